@@ -1,0 +1,19 @@
+"""The token-level MDP (batched, on torch tensors) and its gymnasium environments."""
+
+from __future__ import annotations
+
+from seqil.mdp.registration import ENVIRONMENTS, register_environments
+
+__all__ = ["ENVIRONMENTS", "MDPState", "SeqilEnv", "StepResult", "TokenMDP", "register_environments"]
+
+
+def __getattr__(name: str):  # lazy: torch is imported only when the MDP itself is used
+    if name in {"MDPState", "StepResult", "TokenMDP"}:
+        from seqil.mdp import batched
+
+        return getattr(batched, name)
+    if name == "SeqilEnv":
+        from seqil.mdp.env import SeqilEnv
+
+        return SeqilEnv
+    raise AttributeError(name)

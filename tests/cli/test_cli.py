@@ -1,0 +1,83 @@
+"""The command line: instant help, clean errors, the sub-commands on real defaults."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from seqil.cli.main import main
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "seqil.cli.main", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_help_does_not_import_torch() -> None:
+    code = (
+        "import sys; from seqil.cli.main import main\n"
+        "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+        "assert 'torch' not in sys.modules and 'transformers' not in sys.modules, 'heavy import'"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert "demo" in result.stdout and "envs" in result.stdout
+
+
+def test_malformed_conll_is_a_clean_error(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.conll"
+    bad.write_text("Paris\tB-location\nis\tO\nlovely\n\n", encoding="utf-8")
+    result = _run("data", "--task", "ner", "--data", str(bad))
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    assert "bad.conll" in result.stderr and "line 3" in result.stderr
+
+
+def test_jsonl_row_missing_field_is_a_clean_error(tmp_path: Path) -> None:
+    bad = tmp_path / "docs.jsonl"
+    bad.write_text('{"source": "a b c", "target": "a"}\n{"source": "d e"}\n', encoding="utf-8")
+    result = _run("data", "--task", "summarize", "--data", str(bad))
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "docs.jsonl" in result.stderr and "target" in result.stderr
+    assert "2" in result.stderr  # the row / line
+
+
+def test_unknown_task_is_a_clean_error(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["data", "--task", "parsing"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown task 'parsing'" in err and "descramble" in err
+
+
+def test_data_shows_examples(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["data", "--task", "descramble", "--split", "test", "--show", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "descramble / test:" in out and out.count("source:") == 2
+
+
+def test_envs_lists_every_environment(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["envs"]) == 0
+    out = capsys.readouterr().out
+    for env_id in ("seqil/NER-v0", "seqil/Descramble-v0", "seqil/Summarize-v0"):
+        assert env_id in out
+    assert "Discrete(" in out and "observation source" in out
+
+
+def test_demo_expert_beats_random(capsys: pytest.CaptureFixture[str]) -> None:
+    from seqil.cli.demo import run_demo
+
+    results = run_demo(["descramble", "ner"], episodes=10)
+    by = {(r.task, r.policy): r for r in results}
+    for task in ("descramble", "ner"):
+        assert by[task, "expert"].mean_loss == 0.0
+        assert by[task, "random"].mean_loss > 0.0
+    assert by["descramble", "expert"].metrics["kendall_tau"] > by["descramble", "random"].metrics[
+        "kendall_tau"
+    ]
+    assert "oracle loss" in capsys.readouterr().out

@@ -1,0 +1,69 @@
+"""The gymnasium environments: registration, env_checker, vector envs, expert roll-outs."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import seqil  # noqa: F401  (registers the environments)
+from seqil.mdp import ENVIRONMENTS
+
+ENV_IDS = sorted(ENVIRONMENTS)
+
+
+@pytest.fixture(scope="module", params=ENV_IDS)
+def env(request: pytest.FixtureRequest) -> gymnasium.Env:
+    env = gymnasium.make(request.param, split="validation")
+    yield env
+    env.close()
+
+
+def test_registered_on_import() -> None:
+    for env_id in ENV_IDS:
+        assert env_id in gymnasium.registry
+
+
+def test_passes_env_checker(env: gymnasium.Env) -> None:
+    check_env(env.unwrapped, skip_render_check=True)
+
+
+def test_expert_rollout_reaches_zero_loss(env: gymnasium.Env) -> None:
+    for index in range(3):
+        obs, info = env.reset(options={"index": index})
+        done, total, steps = False, 0.0, 0
+        while not done:
+            assert obs["prefix"].dtype == np.int64 and obs["lengths"][1] == steps
+            assert info["action_mask"].shape == (env.action_space.n,)
+            assert info["optimal_actions"].size >= 1
+            obs, reward, terminated, truncated, info = env.step(info["optimal_actions"][0])
+            total += reward
+            done = terminated or truncated
+            steps += 1
+        assert terminated and info["loss"] == 0.0 and total == 0.0
+        base = env.unwrapped
+        assert info["prediction"] == base.tokenizer.decode(base.reference, skip_special_tokens=True)
+
+
+def test_wrong_action_costs(env: gymnasium.Env) -> None:
+    _, info = env.reset(options={"index": 0})
+    wrong = next(
+        a for a in range(3, env.action_space.n) if a not in set(info["optimal_actions"].tolist())
+    )
+    _, reward, terminated, truncated, info = env.step(wrong)
+    while not (terminated or truncated):
+        _, reward, terminated, truncated, info = env.step(info["optimal_actions"][0])
+    assert info["loss"] > 0 and reward == -info["loss"]
+
+
+def test_sync_vector_env() -> None:
+    vec = gymnasium.vector.SyncVectorEnv(
+        [lambda: gymnasium.make("seqil/NER-v0", split="validation") for _ in range(2)]
+    )
+    obs, _ = vec.reset(seed=0)
+    assert obs["source"].shape[0] == 2
+    for _ in range(3):
+        obs, rewards, terminated, truncated, _ = vec.step(vec.action_space.sample())
+        assert rewards.shape == (2,)
+    vec.close()
