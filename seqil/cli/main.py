@@ -22,6 +22,20 @@ def _build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
+    train = sub.add_parser(
+        "train",
+        help="train a policy with a learner (bc, dagger, scheduled_sampling, aggrevate)",
+        description="Train a policy. Any config field is an option (--learning-rate 3e-4, "
+        "--rounds 6 …); see `seqil train --algo ALGO --help` for the learner's fields. "
+        "Sources are applied in order: the learner's defaults, --config YAML, the command line.",
+        add_help=False,
+        allow_abbrev=False,
+    )
+    train.add_argument("--algo", default="bc", help="the learner (default: bc)")
+    train.add_argument("--config", default=None, help="a YAML file of config fields")
+    train.add_argument("-h", "--help", action="store_true", help="show the learner's options")
+    train.set_defaults(func=_cmd_train)
+
     envs = sub.add_parser("envs", help="list the gymnasium environments and their spaces")
     envs.set_defaults(func=_cmd_envs)
 
@@ -53,7 +67,10 @@ def _build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser()
-    args = parser.parse_args(argv)
+    args, rest = parser.parse_known_args(argv)
+    if rest and args.command != "train":
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
+    args.rest = rest
     from seqil.errors import SeqilError
 
     try:
@@ -70,6 +87,26 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 # ---------------------------------------------------------------------- sub-commands
+def _cmd_train(args: argparse.Namespace) -> int:
+    from seqil.algorithms import get_algorithm
+    from seqil.algorithms.config import parse_config
+
+    config_class, train = get_algorithm(args.algo)
+    if args.help:
+        from transformers import HfArgumentParser
+
+        helper = HfArgumentParser(config_class)
+        helper.prog = f"seqil train --algo {args.algo}"
+        print(helper.format_help())
+        return 0
+    config = parse_config(config_class, args.rest, yaml_file=args.config, algo=args.algo)
+    metrics = train(config)
+    print(f"\n{args.algo} on {config.task} ({config.eval_split}), saved in {config.output_dir}:")
+    for key, value in metrics.items():
+        print(f"  {key:<24} {value:.4f}")
+    return 0
+
+
 def _cmd_envs(args: argparse.Namespace) -> int:
     import gymnasium
 

@@ -201,11 +201,15 @@ class TokenMDP:
         steps = torch.arange(state.t)[None, :]
         live = steps < state.lengths[:, None]
         if self.shaping:
-            potential = -labels.eos_cost
+            # States after the EOS keep the potential of the finished output.
+            content = self._content_lengths()
+            potential = -labels.eos_cost.float()
+            after = torch.arange(potential.shape[1])[None, :] > content[:, None]
+            potential = torch.where(after, -self._at_current(labels.eos_cost).float()[:, None], potential)
             return torch.where(live, potential[:, 1:] - potential[:, :-1], 0.0)
         rewards = torch.zeros(state.prefix.shape, dtype=torch.float)
         last = (state.lengths - 1).clamp(min=0)
-        final = -self._at_current(labels.eos_cost)
+        final = -self._at_current(labels.eos_cost).float()
         rows = state.done.nonzero().squeeze(1)
         rewards[rows, last[rows]] = final[rows]
         return rewards
@@ -245,4 +249,4 @@ class TokenMDP:
 
     def _final_losses(self) -> torch.Tensor:
         """[B] the loss of each row's output if it stopped now (its EOS cost)."""
-        return self._at_current(self._labels_now().eos_cost)
+        return self._at_current(self._labels_now().eos_cost).float()

@@ -1,0 +1,33 @@
+"""The learners, one module each, all on the engine in ``engine.py``.
+
+``get_algorithm(name)`` returns ``(config class, train function)``; modules are imported on
+demand because they pull in torch and transformers.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from typing import Any
+
+from seqil.errors import UnknownNameError
+
+ALGORITHMS: dict[str, tuple[str, str]] = {
+    "bc": ("seqil.algorithms.bc", "BCConfig"),
+    "dagger": ("seqil.algorithms.dagger", "DAggerConfig"),
+    "scheduled_sampling": ("seqil.algorithms.scheduled_sampling", "ScheduledSamplingConfig"),
+    "aggrevate": ("seqil.algorithms.aggrevate", "AggreVaTeConfig"),
+}
+
+
+def list_algorithms() -> list[str]:
+    return sorted(ALGORITHMS)
+
+
+def get_algorithm(name: str) -> tuple[type, Callable[[Any], dict[str, float]]]:
+    """``(config_class, train)`` of the learner ``name``."""
+    if name not in ALGORITHMS:
+        raise UnknownNameError("algorithm", name, ALGORITHMS)
+    module_name, config_name = ALGORITHMS[name]
+    module = importlib.import_module(module_name)
+    return getattr(module, config_name), module.train

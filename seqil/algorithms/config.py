@@ -1,0 +1,177 @@
+"""The configuration every learner shares, and the one parser: defaults → YAML → command line.
+
+Each learner's config extends ``ImitationConfig``, itself a ``Seq2SeqTrainingArguments``,
+so every Trainer option (learning rate, batch size, ``max_steps``, ``report_to`` …) is a
+field too. Defaults here differ from the Trainer's where a tiny model trained from scratch
+on a CPU wants something else (a larger learning rate, no checkpoints, no reporting).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, TypeVar
+
+from transformers import HfArgumentParser, Seq2SeqTrainingArguments
+from transformers.trainer_utils import SaveStrategy
+from transformers.training_args import OptimizerNames
+
+from seqil.errors import SeqilError
+
+TOKENIZER_KINDS = ("word", "bpe")
+
+C = TypeVar("C", bound="ImitationConfig")
+
+
+@dataclass
+class ImitationConfig(Seq2SeqTrainingArguments):
+    """Options shared by every learner (the Trainer's own options are fields too)."""
+
+    algo: str = field(default="bc", metadata={"help": "the learner (set by `seqil train --algo`)"})
+    task: str = field(
+        default="descramble", metadata={"help": "the task: ner, descramble or summarize"}
+    )
+    data: str | None = field(
+        default=None,
+        metadata={"help": "local data file or folder; the task's embedded default when unset"},
+    )
+    dataset: str | None = field(
+        default=None, metadata={"help": "a Hugging Face hub data set name (instead of --data)"}
+    )
+    model: str | None = field(
+        default=None,
+        metadata={
+            "help": "a hub name or local path of any AutoModelForSeq2SeqLM; unset: a tiny T5 "
+            "built from a config with a tokenizer trained on the training split"
+        },
+    )
+    tokenizer_kind: str = field(
+        default="word", metadata={"help": "tokenizer trained when --model is unset: word or bpe"}
+    )
+    vocab_size: int = field(
+        default=8000, metadata={"help": "largest vocabulary of a trained tokenizer"}
+    )
+    d_model: int = field(default=64, metadata={"help": "width of the default tiny T5"})
+    num_layers: int = field(
+        default=2, metadata={"help": "encoder and decoder layers of the default tiny T5"}
+    )
+    dropout_rate: float = field(default=0.1, metadata={"help": "dropout of the default tiny T5"})
+    max_train_examples: int | None = field(
+        default=None, metadata={"help": "use only the first N training examples"}
+    )
+    max_eval_examples: int | None = field(
+        default=500, metadata={"help": "evaluate on at most N dev examples (unset: all)"}
+    )
+    eval_split: str = field(default="validation", metadata={"help": "the split evaluated at the end"})
+    bag_constrained: bool = field(
+        default=True,
+        metadata={"help": "descramble: decode only words still left in the source bag"},
+    )
+    resume: bool = field(
+        default=False, metadata={"help": "continue the run saved in --output-dir"}
+    )
+    overwrite_output_dir: bool = field(
+        default=False, metadata={"help": "replace a finished run in --output-dir"}
+    )
+
+    # Trainer defaults that suit a tiny model trained from scratch on a CPU.
+    output_dir: str | None = field(
+        default=None, metadata={"help": "run folder (default: runs/<task>-<algo>-seed<seed>)"}
+    )
+    learning_rate: float = field(default=1e-3, metadata={"help": "peak learning rate"})
+    per_device_train_batch_size: int = field(default=32, metadata={"help": "training batch"})
+    per_device_eval_batch_size: int = field(default=128, metadata={"help": "decoding batch"})
+    num_train_epochs: float = field(default=10.0, metadata={"help": "training epochs"})
+    warmup_steps: int = field(default=0, metadata={"help": "linear warm-up steps"})
+    save_strategy: SaveStrategy | str = field(
+        default="no", metadata={"help": "Trainer checkpoints (runs save their own state)"}
+    )
+    logging_steps: float = field(default=50, metadata={"help": "log every N steps"})
+    optim: OptimizerNames | str = field(default="adamw_torch", metadata={"help": "optimizer"})
+    use_cpu: bool = field(default=False, metadata={"help": "train on the CPU even with a GPU"})
+    # The engine's collator picks the fields it needs; the Trainer must not drop any.
+    remove_unused_columns: bool = field(
+        default=False, metadata={"help": "leave False: the collator selects the columns"}
+    )
+
+    def __post_init__(self) -> None:
+        from seqil.tasks import list_tasks
+
+        if self.task not in list_tasks():
+            raise SeqilError(f"task: unknown task {self.task!r}; expected one of {list_tasks()}")
+        if self.data and self.dataset:
+            raise SeqilError("give data (a local path) or dataset (a hub name), not both")
+        if self.tokenizer_kind not in TOKENIZER_KINDS:
+            raise SeqilError(f"tokenizer_kind must be one of {TOKENIZER_KINDS}")
+        for name in ("vocab_size", "d_model", "num_layers"):
+            if getattr(self, name) < 1:
+                raise SeqilError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.dropout_rate < 1.0:
+            raise SeqilError(f"dropout_rate must be in [0, 1), got {self.dropout_rate}")
+        for name in ("max_train_examples", "max_eval_examples"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise SeqilError(f"{name} must be >= 1 when set, got {value}")
+        if self.output_dir is None:
+            self.output_dir = os.path.join("runs", f"{self.task}-{self.algo}-seed{self.seed}")
+        super().__post_init__()
+        import torch
+
+        if not torch.cuda.is_available():
+            self.dataloader_pin_memory = False  # pinning only helps a GPU (and warns without)
+
+    @property
+    def source(self) -> str | None:
+        """Where the data comes from: the local path, the hub name or None (default)."""
+        return self.data or self.dataset
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write the final config as JSON (what every run folder keeps)."""
+        Path(path).write_text(self.to_json_string(), encoding="utf-8")
+
+
+def parse_config(
+    config_class: type[C], args: Sequence[str] = (), yaml_file: str | None = None, **overrides: Any
+) -> C:
+    """Build a config from its defaults, then a YAML file, then ``overrides``, then ``args``.
+
+    ``args`` are command-line style (``--learning-rate 0.01``); later sources win.
+    """
+    import yaml
+
+    parser = HfArgumentParser(config_class)
+    defaults: dict[str, Any] = {}
+    if yaml_file is not None:
+        path = Path(yaml_file)
+        if not path.is_file():
+            raise SeqilError(f"config file not found: {yaml_file}")
+        try:
+            loaded = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+        except yaml.YAMLError as error:
+            raise SeqilError(f"{yaml_file}: not valid YAML ({error})") from None
+        if not isinstance(loaded, dict):
+            raise SeqilError(f"{yaml_file}: expected a mapping of config fields at the top")
+        defaults.update(loaded)
+    defaults.update(overrides)
+    known = {f.name for f in fields(config_class)}
+    unknown = sorted(set(defaults) - known)
+    if unknown:
+        where = yaml_file or "overrides"
+        raise SeqilError(
+            f"{where}: unknown config field(s) {', '.join(unknown)} for {config_class.__name__}"
+        )
+    parser.set_defaults(**defaults)
+    config, rest = parser.parse_args_into_dataclasses(
+        args=list(args), return_remaining_strings=True
+    )
+    if rest:
+        raise SeqilError(f"unknown option(s) for {config_class.__name__}: {' '.join(rest)}")
+    return config
+
+
+def config_to_dict(config: ImitationConfig) -> dict[str, Any]:
+    """The config as plain JSON-able values."""
+    return json.loads(config.to_json_string())

@@ -1,0 +1,475 @@
+"""The training engine every learner shares, built on transformers' ``Seq2SeqTrainer``.
+
+A trajectory of T states is ONE training example (DESIGN.md §3): its decoder inputs are the
+roll-in shifted right and its labels are the oracle's action at every position (a hard
+target), or, for cost-sensitive learners, a distribution ∝ exp(−Q*/τ) built from the
+oracle's compact cost table (a soft target). One forward/backward pass trains all T states.
+
+``prepare`` turns a config into the task, tokenizer, policy and encoded splits;
+``ImitationTrainer`` adds the soft-target loss and optional per-step hooks to the Trainer;
+``decode_and_score`` is the free-running dev evaluation every run ends with; ``save_run``
+writes what a run folder holds (model, tokenizer, config, metrics), loadable with
+``from_pretrained``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from transformers import Seq2SeqTrainer
+
+from seqil.algorithms.config import ImitationConfig
+from seqil.algorithms.rollin import roll_in
+from seqil.errors import SeqilError
+
+IGNORE_INDEX = -100
+TOKENIZER_DIR = "tokenizer"
+
+
+@dataclass
+class Prepared:
+    """Everything a learner needs, built once from its config."""
+
+    config: ImitationConfig
+    task: Any
+    tokenizer: Any
+    model: torch.nn.Module
+    oracle: Any
+    train_raw: Any
+    train: Any
+    eval_raw: Any
+    eval: Any
+
+    @property
+    def eos_id(self) -> int:
+        return int(self.tokenizer.eos_token_id)
+
+    @property
+    def pad_id(self) -> int:
+        return int(self.tokenizer.pad_token_id)
+
+    def action_mask(self) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        """The task's allowed-action mask bound to this tokenizer."""
+        task, tokenizer = self.task, self.tokenizer
+        vocab = self.model.config.vocab_size
+
+        def mask(source: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+            allowed = task.action_mask(source.cpu(), prefix.cpu(), tokenizer)
+            if allowed.shape[1] < vocab:  # the embedding may be padded past the tokenizer
+                pad = allowed.new_zeros(allowed.shape[0], vocab - allowed.shape[1])
+                allowed = torch.cat([allowed, pad], dim=1)
+            return allowed
+
+        return mask
+
+
+def _task_options(config: ImitationConfig) -> dict[str, Any]:
+    return {"bag_constrained": config.bag_constrained} if config.task == "descramble" else {}
+
+
+def prepare(config: ImitationConfig, *, model_dir: str | None = None) -> Prepared:
+    """Build task, tokenizer, policy and encoded splits from ``config``.
+
+    ``model_dir`` (a run folder or a saved model) takes precedence over ``config.model``:
+    a resumed run reloads its own weights and tokenizer.
+    """
+    from transformers import set_seed
+
+    from seqil.models import build_default_model, load_model, load_tokenizer
+    from seqil.tasks import get_task
+
+    set_seed(config.seed)  # the initial weights depend on the seed only
+    task = get_task(config.task, **_task_options(config))
+    train_raw = task.load(config.source, split="train")
+    if config.max_train_examples is not None:
+        train_raw = train_raw.select(range(min(config.max_train_examples, len(train_raw))))
+    eval_raw = task.load(config.source, split=config.eval_split)
+    if config.max_eval_examples is not None:
+        eval_raw = eval_raw.select(range(min(config.max_eval_examples, len(eval_raw))))
+
+    source = model_dir or config.model
+    if source is not None:
+        tokenizer_path = Path(source) / TOKENIZER_DIR
+        tokenizer = load_tokenizer(str(tokenizer_path if tokenizer_path.is_dir() else source))
+        model = load_model(source)
+        _ensure_task_tokens(task, tokenizer, model)
+    else:
+        tokenizer = task.build_tokenizer(
+            train_raw, kind=config.tokenizer_kind, vocab_size=config.vocab_size
+        )
+        model = build_default_model(
+            len(tokenizer),
+            pad_id=tokenizer.pad_token_id,
+            eos_id=tokenizer.eos_token_id,
+            d_model=config.d_model,
+            num_layers=config.num_layers,
+            num_decoder_layers=config.num_layers,
+            dropout_rate=config.dropout_rate,
+        )
+    return Prepared(
+        config=config,
+        task=task,
+        tokenizer=tokenizer,
+        model=model,
+        oracle=task.oracle(tokenizer),
+        train_raw=train_raw,
+        train=task.encode(train_raw, tokenizer),
+        eval_raw=eval_raw,
+        eval=task.encode(eval_raw, tokenizer),
+    )
+
+
+def _ensure_task_tokens(task: Any, tokenizer: Any, model: torch.nn.Module) -> None:
+    """A pretrained tokenizer lacks NER's tags: add them as single tokens and grow the model."""
+    extra = list(getattr(task, "label_names", []) or [])
+    missing = [tag for tag in extra if tag not in tokenizer.get_vocab()]
+    if missing:
+        tokenizer.add_tokens(missing)
+    if len(tokenizer) > model.get_input_embeddings().weight.shape[0]:
+        model.resize_token_embeddings(len(tokenizer))
+
+
+# ---------------------------------------------------------------------- batching
+def pad_batch(
+    rows: Sequence[Sequence[int]], value: int, width: int | None = None
+) -> torch.Tensor:
+    """[B, max length] LongTensor of ``rows`` right-padded with ``value``."""
+    width = max((len(r) for r in rows), default=0) if width is None else width
+    out = torch.full((len(rows), width), value, dtype=torch.long)
+    for i, row in enumerate(rows):
+        out[i, : len(row)] = torch.as_tensor(list(row)[:width], dtype=torch.long)
+    return out
+
+
+def strip_reference(labels: Sequence[int], eos_id: int, pad_id: int) -> list[int]:
+    """A target's content tokens: padding and the final EOS removed."""
+    out = [int(i) for i in labels if i != pad_id and i != IGNORE_INDEX]
+    return out[:-1] if out and out[-1] == eos_id else out
+
+
+class Collator:
+    """Pads a list of encoded examples into a training batch.
+
+    Recognised fields: ``input_ids`` / ``attention_mask`` (the source), ``labels`` (targets
+    per position, IGNORE_INDEX where none), optional ``decoder_input_ids`` (a roll-in shifted
+    right; when absent the model shifts ``labels``), and the optional soft-target table
+    ``cost_ref_tokens`` [M], ``cost_ref`` [T, M], ``cost_other`` [T], ``cost_eos`` [T].
+    """
+
+    def __init__(self, pad_id: int) -> None:
+        self.pad_id = pad_id
+
+    def __call__(self, features: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
+        batch: dict[str, torch.Tensor] = {
+            "input_ids": pad_batch([f["input_ids"] for f in features], self.pad_id),
+        }
+        batch["attention_mask"] = (batch["input_ids"] != self.pad_id).long()
+        labels = [f["labels"] for f in features]
+        width = max(len(x) for x in labels)
+        batch["labels"] = pad_batch(labels, IGNORE_INDEX, width)
+        if "decoder_input_ids" in features[0]:
+            batch["decoder_input_ids"] = pad_batch(
+                [f["decoder_input_ids"] for f in features], self.pad_id, width
+            )
+        if "cost_ref" in features[0]:
+            refs = [f["cost_ref_tokens"] for f in features]
+            m = max(1, max(len(r) for r in refs))
+            batch["cost_ref_tokens"] = pad_batch(refs, -1, m)
+            ref = torch.full((len(features), width, m), float("inf"))
+            other = torch.full((len(features), width), float("inf"))
+            eos = torch.full((len(features), width), float("inf"))
+            for i, f in enumerate(features):
+                table = torch.as_tensor(f["cost_ref"], dtype=torch.float).reshape(-1, len(refs[i]))
+                t = table.shape[0]
+                ref[i, :t, : table.shape[1]] = table
+                other[i, :t] = torch.as_tensor(f["cost_other"], dtype=torch.float)
+                eos[i, :t] = torch.as_tensor(f["cost_eos"], dtype=torch.float)
+            batch["cost_ref"], batch["cost_other"], batch["cost_eos"] = ref, other, eos
+        return batch
+
+
+# ---------------------------------------------------------------------- losses
+def soft_targets(
+    ref_tokens: torch.Tensor,
+    ref_costs: torch.Tensor,
+    other_cost: torch.Tensor,
+    eos_cost: torch.Tensor,
+    vocab_size: int,
+    eos_id: int,
+    temperature: float,
+) -> torch.Tensor:
+    """Target distribution p(a | s_t) ∝ exp(−Q*(s_t, a) / τ) over the vocabulary.
+
+    AggreVaTeD's cost-sensitive target (Sun et al. 2017, §3) with exact Q*; a small τ
+    approaches the hard oracle label, a large one spreads mass over near-optimal tokens.
+
+    Args:
+        ref_tokens: [B, M] reference ids (−1 for padding).
+        ref_costs: [B, T, M] Q* of appending each reference token (inf for padding).
+        other_cost: [B, T] Q* of any token outside the reference; eos_cost: [B, T].
+    Returns:
+        [B, T] rows of [V] probabilities; rows whose costs are all inf (padding) are 0.
+    """
+    batch, steps, _ = ref_costs.shape
+    dense = other_cost[:, :, None].expand(batch, steps, vocab_size).clone()
+    index = ref_tokens.clamp(min=0)[:, None, :].expand(batch, steps, -1)
+    costs = torch.where(ref_tokens[:, None, :] >= 0, ref_costs, float("inf"))
+    dense.scatter_reduce_(2, index, costs, reduce="amin", include_self=True)
+    dense[:, :, eos_id] = eos_cost
+    # Costs are shifted by their minimum so that exp never underflows on the best token.
+    finite = torch.isfinite(dense)
+    best = torch.where(finite, dense, float("inf")).amin(dim=-1, keepdim=True)
+    best = torch.where(torch.isfinite(best), best, torch.zeros_like(best))
+    logits = torch.where(finite, -(dense - best) / temperature, float("-inf"))
+    valid = finite.any(dim=-1, keepdim=True)
+    probs = torch.softmax(torch.where(valid, logits, torch.zeros_like(logits)), dim=-1)
+    return probs * valid
+
+
+def soft_cross_entropy(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Mean over positions with a target of −Σ_a p(a) log π(a | s).
+
+    Args:
+        logits: [B, T, V]; targets: [B, T, V] (rows of zeros are ignored).
+    """
+    has_target = targets.sum(-1) > 0
+    log_probs = torch.log_softmax(logits.float(), dim=-1)
+    per_position = -(targets * log_probs.masked_fill(targets == 0, 0.0)).sum(-1)
+    return per_position[has_target].sum() / has_target.sum().clamp(min=1)
+
+
+class ImitationTrainer(Seq2SeqTrainer):
+    """A ``Seq2SeqTrainer`` that trains on roll-ins and, when present, soft targets.
+
+    Args (beyond the Trainer's):
+        soft_temperature: τ of the soft targets built from the batch's cost table.
+        eos_id: the EOS id (the column of ``cost_eos``).
+        batch_hook: ``f(trainer, model, inputs) -> inputs`` applied to every training
+            batch before the loss (scheduled sampling rewrites decoder inputs here).
+    """
+
+    def __init__(
+        self,
+        *args: Any,
+        soft_temperature: float = 1.0,
+        eos_id: int = 1,
+        batch_hook: Callable[[Any, torch.nn.Module, dict[str, Any]], dict[str, Any]] | None = None,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(*args, **kwargs)
+        self.soft_temperature = soft_temperature
+        self.eos_id = eos_id
+        self.batch_hook = batch_hook
+
+    def compute_loss(
+        self,
+        model: torch.nn.Module,
+        inputs: dict[str, Any],
+        return_outputs: bool = False,
+        num_items_in_batch: Any = None,
+    ):
+        inputs = dict(inputs)
+        if self.batch_hook is not None and model.training:
+            inputs = self.batch_hook(self, model, inputs)
+        cost_keys = ("cost_ref_tokens", "cost_ref", "cost_other", "cost_eos")
+        if "cost_ref" not in inputs:
+            for key in cost_keys:
+                inputs.pop(key, None)
+            return super().compute_loss(model, inputs, return_outputs, num_items_in_batch)
+        costs = [inputs.pop(key) for key in cost_keys]
+        labels = inputs.pop("labels")
+        decoder_input_ids = inputs.pop("decoder_input_ids", None)
+        if decoder_input_ids is None:
+            decoder_input_ids = model.prepare_decoder_input_ids_from_labels(
+                labels=labels.clamp(min=0)
+            )
+        outputs = model(**inputs, decoder_input_ids=decoder_input_ids)
+        vocab = outputs.logits.shape[-1]
+        targets = soft_targets(*costs, vocab, self.eos_id, self.soft_temperature)
+        targets = targets * (labels != IGNORE_INDEX)[..., None]
+        loss = soft_cross_entropy(outputs.logits, targets)
+        return (loss, outputs) if return_outputs else loss
+
+
+def make_trainer(
+    prepared: Prepared,
+    train_dataset: Any,
+    *,
+    args: ImitationConfig | None = None,
+    callbacks: list[Any] | None = None,
+    **kwargs: Any,
+) -> ImitationTrainer:
+    """An ``ImitationTrainer`` on ``train_dataset`` with the engine's collator."""
+    return ImitationTrainer(
+        model=prepared.model,
+        args=args or prepared.config,
+        train_dataset=train_dataset,
+        data_collator=Collator(prepared.pad_id),
+        processing_class=prepared.tokenizer,
+        callbacks=callbacks,
+        eos_id=prepared.eos_id,
+        **kwargs,
+    )
+
+
+# ---------------------------------------------------------------------- evaluation
+def references_tensor(prepared: Prepared, labels: Sequence[Sequence[int]]):
+    """([B, M] references padded with pad, [B] lengths) from encoded ``labels``."""
+    refs = [strip_reference(x, prepared.eos_id, prepared.pad_id) for x in labels]
+    return pad_batch(refs, prepared.pad_id), torch.tensor([len(r) for r in refs])
+
+
+def decode_dataset(
+    prepared: Prepared,
+    dataset: Any,
+    *,
+    batch_size: int | None = None,
+    desc: str = "decoding",
+    **rollin_options: Any,
+) -> list[list[int]]:
+    """Free-running (greedy, masked) outputs for every example, EOS stripped."""
+    from tqdm.auto import tqdm
+
+    model = prepared.model
+    device = next(model.parameters()).device
+    batch_size = batch_size or prepared.config.per_device_eval_batch_size
+    outputs: list[list[int]] = []
+    mask = prepared.action_mask()
+    for start in tqdm(range(0, len(dataset), batch_size), desc=desc, leave=False):
+        rows = dataset[start : start + batch_size]
+        input_ids = pad_batch(rows["input_ids"], prepared.pad_id).to(device)
+        rollin = roll_in(
+            model,
+            input_ids,
+            (input_ids != prepared.pad_id).long(),
+            max_length=prepared.task.max_target_length,
+            eos_id=prepared.eos_id,
+            pad_id=prepared.pad_id,
+            action_mask=mask,
+            **rollin_options,
+        )
+        content = rollin.content_lengths(prepared.eos_id).tolist()
+        tokens = rollin.tokens.cpu().tolist()
+        outputs.extend(row[:n] for row, n in zip(tokens, content, strict=True))
+    return outputs
+
+
+def decode_and_score(prepared: Prepared, dataset: Any = None, raw: Any = None) -> dict[str, float]:
+    """Greedy free-running decode of the dev split: task metrics, mean oracle loss, and the
+    teacher-forced vs free-running per-token error (``tf_error``, ``fr_error``, their gap)."""
+    dataset = prepared.eval if dataset is None else dataset
+    raw = prepared.eval_raw if raw is None else raw
+    outputs = decode_dataset(prepared, dataset)
+    predictions = [prepared.tokenizer.decode(o, skip_special_tokens=True) for o in outputs]
+    metrics = dict(prepared.task.compute_metrics(predictions, [list(r) for r in raw["references"]]))
+    refs = [strip_reference(x, prepared.eos_id, prepared.pad_id) for x in dataset["labels"]]
+    losses = [prepared.oracle.loss(o, r) for o, r in zip(outputs, refs, strict=True)]
+    metrics["oracle_loss"] = float(sum(losses) / max(len(losses), 1))
+    metrics.update(token_errors(prepared, dataset, outputs))
+    metrics["examples"] = float(len(outputs))
+    return metrics
+
+
+@torch.no_grad()
+def token_errors(
+    prepared: Prepared, dataset: Any, outputs: Sequence[Sequence[int]]
+) -> dict[str, float]:
+    """Per-token error against the oracle, teacher-forced (TF) and free-running (FR).
+
+    TF: the policy's masked greedy action on each reference prefix; FR: the actions of its
+    own free-running outputs (EOS included). An error is an action outside the oracle's
+    optimal set at that state (DESIGN.md §4). ``error_gap`` = FR − TF: how much worse the
+    policy does on its own prefixes — a setting without a gap has no exposure bias to fix.
+    """
+    model = prepared.model
+    device = next(model.parameters()).device
+    eos, pad = prepared.eos_id, prepared.pad_id
+    mask = prepared.action_mask()
+    batch_size = prepared.config.per_device_eval_batch_size
+    counts = {"tf_errors": 0.0, "tf_states": 0.0, "fr_errors": 0.0, "fr_states": 0.0}
+    was_training = model.training
+    model.eval()
+    for begin in range(0, len(dataset), batch_size):
+        rows = dataset[begin : begin + batch_size]
+        input_ids = pad_batch(rows["input_ids"], pad)
+        references, ref_lengths = references_tensor(prepared, rows["labels"])
+        batch = input_ids.shape[0]
+        # Teacher forcing: decoder input = [start] + reference; states 0..m (m: stop).
+        targets = torch.cat([references, torch.full((batch, 1), pad)], dim=1)
+        targets[torch.arange(batch), ref_lengths] = eos
+        labels = torch.where(
+            torch.arange(targets.shape[1])[None, :] <= ref_lengths[:, None], targets, IGNORE_INDEX
+        )
+        logits = model(
+            input_ids=input_ids.to(device),
+            attention_mask=(input_ids != pad).long().to(device),
+            labels=labels.to(device),
+        ).logits.float().cpu()
+        for t in range(logits.shape[1]):
+            allowed = mask(input_ids, references[:, :t])
+            logits[:, t] = logits[:, t].masked_fill(~allowed[:, : logits.shape[-1]], float("-inf"))
+        tf_actions = logits.argmax(-1)
+        tf_labels = prepared.oracle.label(references, ref_lengths, references, ref_lengths)
+        states = tf_labels.num_states
+        actions = torch.full((batch, states), pad, dtype=torch.long)
+        width = min(states, tf_actions.shape[1])
+        actions[:, :width] = tf_actions[:, :width]
+        ok = tf_labels.is_optimal(actions) | ~tf_labels.valid
+        counts["tf_errors"] += float((~ok).sum())
+        counts["tf_states"] += float(tf_labels.valid.sum())
+        # Free running: the policy's own outputs, each action judged on its own prefix.
+        own = [list(o) for o in outputs[begin : begin + batch]]
+        content = torch.tensor([len(o) for o in own])
+        tokens = pad_batch([o + [eos] for o in own], pad)
+        fr_labels = prepared.oracle.label(tokens, content, references, ref_lengths)
+        fr_actions = torch.full((batch, fr_labels.num_states), pad, dtype=torch.long)
+        fr_actions[:, : tokens.shape[1]] = tokens
+        # An output cut at the maximum length counts as stopped there (its last action EOS).
+        ok = fr_labels.is_optimal(fr_actions) | ~fr_labels.valid
+        counts["fr_errors"] += float((~ok).sum())
+        counts["fr_states"] += float(fr_labels.valid.sum())
+    if was_training:
+        model.train()
+    tf = counts["tf_errors"] / max(counts["tf_states"], 1.0)
+    fr = counts["fr_errors"] / max(counts["fr_states"], 1.0)
+    return {"tf_error": tf, "fr_error": fr, "error_gap": fr - tf}
+
+
+# ---------------------------------------------------------------------- run folders
+def save_run(
+    prepared: Prepared, output_dir: str | os.PathLike[str], metrics: dict[str, Any]
+) -> Path:
+    """Write model, tokenizer, final config and metrics to ``output_dir`` (atomically each)."""
+    out = Path(output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    prepared.model.save_pretrained(out)
+    prepared.tokenizer.save_pretrained(out / TOKENIZER_DIR)
+    # The tokenizer at the top level too, so AutoTokenizer.from_pretrained(run) works.
+    prepared.tokenizer.save_pretrained(out)
+    write_json_atomic(out / "config.seqil.json", json.loads(prepared.config.to_json_string()))
+    write_json_atomic(out / "metrics.json", metrics)
+    return out
+
+
+def write_json_atomic(path: str | os.PathLike[str], payload: Any) -> None:
+    """Write JSON through a temporary file and a rename, so a crash never leaves half a file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def check_not_clobbering(config: ImitationConfig) -> None:
+    """Refuse to overwrite a finished run unless resuming or explicitly overwriting."""
+    out = Path(config.output_dir or "")
+    if (out / "metrics.json").exists() and not config.resume and not config.overwrite_output_dir:
+        raise SeqilError(
+            f"{out} already holds a finished run; pass --resume to continue it, "
+            "--overwrite-output-dir to replace it, or another --output-dir"
+        )

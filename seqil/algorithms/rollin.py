@@ -1,0 +1,211 @@
+"""Batched, KV-cached roll-ins: π_i = β π* + (1 − β) π̂ (DESIGN.md §3).
+
+One encoder pass, then one cached decoder step per token for the whole batch. The learner's
+action is the (masked) greedy or sampled token; the expert's comes from an ``Expert``; with
+``mixing="state"`` each token is the expert's with probability β, with ``mixing="roll"``
+each whole sequence is. No Python loop over examples: masking, mixing and sampling are
+tensor operations over the batch.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+
+from seqil.errors import SeqilError
+
+MIXINGS = ("state", "roll")
+
+ActionMaskFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+class Expert(Protocol):
+    """The expert policy π* during a roll-in."""
+
+    def next_actions(self, prefix: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        """[B] the expert's action for each row given its prefix [B, t] of ``lengths`` [B]."""
+        ...
+
+
+class OracleExpert:
+    """π* from an oracle: the deterministic optimal token (its ``targets()``) at each state.
+
+    Args:
+        oracle: a ``seqil.oracles`` oracle.
+        references: [B, M] reference ids (padded); reference_lengths: [B].
+        eos_id: returned where the oracle names no token.
+    """
+
+    def __init__(
+        self, oracle, references: torch.Tensor, reference_lengths: torch.Tensor, eos_id: int
+    ) -> None:
+        self.oracle = oracle
+        self.references = references
+        self.reference_lengths = reference_lengths
+        self.eos_id = eos_id
+        self._cursor = oracle.cursor(references, reference_lengths) if hasattr(
+            oracle, "cursor"
+        ) else None
+        self._seen = 0
+
+    def next_actions(self, prefix: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        if self._cursor is not None:
+            # Incremental: feed the tokens appended since the last call.
+            while self._seen < prefix.shape[1]:
+                self._cursor.advance(prefix[:, self._seen])
+                self._seen += 1
+            targets = self._cursor.targets(ignore_index=-1)
+        else:
+            labels = self.oracle.label(prefix, lengths, self.references, self.reference_lengths)
+            rows = torch.arange(prefix.shape[0])
+            targets = labels.targets(ignore_index=-1)[rows, lengths]
+        return torch.where(targets < 0, torch.full_like(targets, self.eos_id), targets)
+
+
+@dataclass(frozen=True)
+class Rollin:
+    """The result of a batched roll-in.
+
+    Attributes:
+        tokens: [B, T] the actions, EOS included, padded with ``pad_id`` after it.
+        lengths: [B] actions per row, EOS included.
+        from_expert: [B, T] which actions the expert chose.
+        finished: [B] whether the row ended with EOS (else it hit ``max_length``).
+    """
+
+    tokens: torch.Tensor
+    lengths: torch.Tensor
+    from_expert: torch.Tensor
+    finished: torch.Tensor
+
+    def __post_init__(self) -> None:
+        if self.tokens.shape != self.from_expert.shape:
+            raise SeqilError("tokens and from_expert must have the same shape [B, T]")
+        if self.lengths.shape != (self.tokens.shape[0],):
+            raise SeqilError("lengths must be [B]")
+
+    def content_lengths(self, eos_id: int) -> torch.Tensor:
+        """[B] output lengths without the final EOS."""
+        return self.lengths - self.finished.long()
+
+
+def _cache_kwarg(model: torch.nn.Module) -> str:
+    # transformers 5 renamed ``past_key_values`` to ``cache``; accept either.
+    params = inspect.signature(model.forward).parameters
+    return "cache" if "cache" in params else "past_key_values"
+
+
+@torch.no_grad()
+def roll_in(
+    model: torch.nn.Module,
+    input_ids: torch.Tensor,
+    attention_mask: torch.Tensor,
+    *,
+    max_length: int,
+    eos_id: int,
+    pad_id: int,
+    action_mask: ActionMaskFn | None = None,
+    expert: Expert | None = None,
+    beta: float = 0.0,
+    mixing: str = "state",
+    sample: bool = False,
+    temperature: float = 1.0,
+    generator: torch.Generator | None = None,
+    forced: torch.Tensor | None = None,
+    forced_lengths: torch.Tensor | None = None,
+) -> Rollin:
+    """Decode a batch with the mixture policy β π* + (1 − β) π̂.
+
+    Args:
+        model: an encoder-decoder ``PreTrainedModel`` (π̂).
+        input_ids, attention_mask: [B, S] the sources.
+        max_length: at most this many actions per row (EOS included).
+        action_mask: the task's allowed actions given (source, prefix) -> [B, V] bool.
+        expert: π*; required when ``beta > 0``.
+        beta: the expert's share, per token (``mixing="state"``) or per sequence ("roll").
+        sample: sample π̂'s action from softmax(logits / temperature) instead of argmax.
+        generator: the random source for mixing and sampling (reproducible roll-ins).
+        forced, forced_lengths: [B, P] and [B]: row b's first ``forced_lengths[b]`` actions
+            are ``forced[b]`` (roll-outs that continue a given prefix, as LOLS needs).
+    """
+    if not 0.0 <= beta <= 1.0:
+        raise SeqilError(f"beta must be in [0, 1], got {beta}")
+    if mixing not in MIXINGS:
+        raise SeqilError(f"mixing must be one of {MIXINGS}, got {mixing!r}")
+    if beta > 0 and expert is None:
+        raise SeqilError("beta > 0 needs an expert")
+    if temperature <= 0:
+        raise SeqilError(f"temperature must be > 0, got {temperature}")
+    from transformers.cache_utils import DynamicCache, EncoderDecoderCache
+
+    was_training = model.training
+    model.eval()
+    device = input_ids.device
+    batch = input_ids.shape[0]
+    start = model.config.decoder_start_token_id
+    start = pad_id if start is None else start
+    encoder_outputs = model.get_encoder()(input_ids=input_ids, attention_mask=attention_mask)
+    cache = EncoderDecoderCache(DynamicCache(), DynamicCache())
+    cache_kw = _cache_kwarg(model)
+
+    def uniform(shape: tuple[int, ...]) -> torch.Tensor:
+        return torch.rand(shape, generator=generator, device=device)
+
+    expert_rows = uniform((batch,)) < beta if mixing == "roll" else None
+    tokens = torch.full((batch, max_length), pad_id, dtype=torch.long, device=device)
+    from_expert = torch.zeros((batch, max_length), dtype=torch.bool, device=device)
+    lengths = torch.zeros(batch, dtype=torch.long, device=device)
+    done = torch.zeros(batch, dtype=torch.bool, device=device)
+    decoder_input = torch.full((batch, 1), start, dtype=torch.long, device=device)
+    for t in range(max_length):
+        outputs = model(
+            encoder_outputs=encoder_outputs,
+            attention_mask=attention_mask,
+            decoder_input_ids=decoder_input,
+            use_cache=True,
+            **{cache_kw: cache},
+        )
+        logits = outputs.logits[:, -1, :].float()
+        prefix = tokens[:, :t]
+        if action_mask is not None:
+            allowed = action_mask(input_ids, prefix).to(device)
+            logits = logits.masked_fill(~allowed[:, : logits.shape[-1]], float("-inf"))
+        if sample:
+            probs = torch.softmax(logits / temperature, dim=-1)
+            learner = torch.multinomial(probs, 1, generator=generator).squeeze(1)
+        else:
+            learner = logits.argmax(dim=-1)
+        if beta > 0:
+            assert expert is not None
+            take_expert = expert_rows if expert_rows is not None else uniform((batch,)) < beta
+            if take_expert.any():
+                expert_action = expert.next_actions(prefix, lengths).to(device)
+                action = torch.where(take_expert, expert_action, learner)
+            else:
+                action = learner
+                take_expert = torch.zeros_like(done)
+        else:
+            action = learner
+            take_expert = torch.zeros_like(done)
+        if forced is not None and forced_lengths is not None and t < forced.shape[1]:
+            is_forced = t < forced_lengths.to(device)
+            action = torch.where(is_forced, forced[:, t].to(device), action)
+            take_expert = take_expert & ~is_forced
+        action = torch.where(done, torch.full_like(action, pad_id), action)
+        tokens[:, t] = action
+        from_expert[:, t] = take_expert & ~done
+        lengths += (~done).long()
+        done = done | (action == eos_id)
+        if done.all():
+            tokens = tokens[:, : t + 1]
+            from_expert = from_expert[:, : t + 1]
+            break
+        decoder_input = action[:, None]
+    finished = done.clone()
+    if was_training:
+        model.train()
+    return Rollin(tokens=tokens, lengths=lengths, from_expert=from_expert, finished=finished)

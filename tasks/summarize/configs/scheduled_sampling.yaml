@@ -1,0 +1,9 @@
+# Scheduled sampling on summarisation; oracle labels keep the targets consistent.
+task: summarize
+num_train_epochs: 10
+learning_rate: 0.001
+per_device_train_batch_size: 16
+epsilon_schedule: linear
+epsilon_start: 1.0
+epsilon_end: 0.25
+labels_from: oracle

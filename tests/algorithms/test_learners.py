@@ -1,0 +1,130 @@
+"""Each learner trains a tiny model on small real data and beats the untrained policy.
+
+The data is the embedded descrambling default (real English from CPython's documentation)
+and the synthetic NER sample; runs are a few hundred steps with fixed seeds.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from seqil.algorithms import get_algorithm
+from seqil.algorithms.config import parse_config
+from seqil.algorithms.engine import decode_and_score, prepare, strip_reference
+
+TINY = [
+    "--max-train-examples", "400",
+    "--max-eval-examples", "100",
+    "--per-device-train-batch-size", "32",
+    "--num-train-epochs", "8",
+    "--learning-rate", "0.003",
+    "--logging-steps", "1000",
+    "--disable-tqdm", "true",
+    "--seed", "0",
+]  # fmt: skip
+LEARNER_ARGS = {
+    "bc": [],
+    "dagger": ["--rounds", "2"],
+    "scheduled_sampling": ["--labels-from", "oracle", "--epsilon-end", "0.5"],
+    "aggrevate": ["--rounds", "2"],
+}
+
+
+def _config(algo: str, task: str, out: Path, *extra: str):
+    config_class, _ = get_algorithm(algo)
+    args = ["--task", task, "--output-dir", str(out), *TINY, *LEARNER_ARGS[algo], *extra]
+    return parse_config(config_class, args, algo=algo)
+
+
+@pytest.fixture(scope="module")
+def untrained() -> dict[str, dict[str, float]]:
+    """Dev metrics of the untrained tiny policy, per task (same seed → same init)."""
+    scores = {}
+    for task in ("descramble", "ner"):
+        config = _config("bc", task, Path("unused"))
+        torch.manual_seed(config.seed)
+        scores[task] = decode_and_score(prepare(config))
+    return scores
+
+
+@pytest.mark.parametrize("algo", ["bc", "dagger", "scheduled_sampling", "aggrevate"])
+def test_learner_improves_descrambling(algo: str, tmp_path: Path, untrained) -> None:
+    _, train = get_algorithm(algo)
+    metrics = train(_config(algo, "descramble", tmp_path / algo))
+    before = untrained["descramble"]
+    assert metrics["oracle_loss"] < before["oracle_loss"]
+    assert metrics["kendall_tau"] > before["kendall_tau"]
+    saved = json.loads((tmp_path / algo / "metrics.json").read_text())
+    assert saved["kendall_tau"] == metrics["kendall_tau"]
+    assert (tmp_path / algo / "config.seqil.json").exists()
+    assert (tmp_path / algo / "model.safetensors").exists()
+
+
+@pytest.mark.parametrize("algo", ["bc", "dagger"])
+def test_learner_improves_ner(algo: str, tmp_path: Path, untrained) -> None:
+    _, train = get_algorithm(algo)
+    metrics = train(_config(algo, "ner", tmp_path / algo))
+    assert metrics["token_accuracy"] > untrained["ner"]["token_accuracy"]
+
+
+def test_dagger_labels_are_the_oracles(tmp_path: Path) -> None:
+    from datasets import load_from_disk
+
+    config = _config("dagger", "descramble", tmp_path / "run", "--max-train-examples", "64")
+    _, train = get_algorithm("dagger")
+    train(config)
+    prepared = prepare(config)
+    oracle, eos, pad = prepared.oracle, prepared.eos_id, prepared.pad_id
+    for round_index in range(config.rounds):
+        data = load_from_disk(str(tmp_path / "run" / "rounds" / f"round-{round_index:03d}" / "data"))
+        checked = 0
+        by_source = {tuple(r["input_ids"]): r["labels"] for r in prepared.train}
+        for row in data:
+            reference = strip_reference(by_source[tuple(row["input_ids"])], eos, pad)
+            rollin = row["decoder_input_ids"][1:]
+            for t, label in enumerate(row["labels"]):
+                assert label in oracle.optimal_actions(rollin[:t], reference)
+                checked += 1
+        assert checked > 100
+    manifest = json.loads((tmp_path / "run" / "rounds" / "manifest.json").read_text())
+    assert manifest["format_version"] == 1
+    assert [r["beta"] for r in manifest["rounds"]] == [1.0, 0.5]
+    assert all(r["trained"] for r in manifest["rounds"])
+
+
+def test_dagger_resume_reproduces_the_uninterrupted_run(tmp_path: Path, monkeypatch) -> None:
+    from safetensors.torch import load_file
+
+    import seqil.algorithms.dagger as dagger
+
+    args = ["--max-train-examples", "96", "--num-train-epochs", "2", "--rounds", "3"]
+    _, train = get_algorithm("dagger")
+    full = train(_config("dagger", "descramble", tmp_path / "full", *args))
+
+    calls = {"n": 0}
+    real = dagger.make_trainer
+
+    def crash_in_round_two(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt("killed")
+        return real(*a, **k)
+
+    monkeypatch.setattr(dagger, "make_trainer", crash_in_round_two)
+    with pytest.raises(KeyboardInterrupt):
+        train(_config("dagger", "descramble", tmp_path / "cut", *args))
+    monkeypatch.setattr(dagger, "make_trainer", real)
+    manifest = json.loads((tmp_path / "cut" / "rounds" / "manifest.json").read_text())
+    assert [r["trained"] for r in manifest["rounds"]] == [True, False]
+    resumed = train(_config("dagger", "descramble", tmp_path / "cut", *args, "--resume"))
+
+    assert resumed == full
+    a = load_file(str(tmp_path / "full" / "model.safetensors"))
+    b = load_file(str(tmp_path / "cut" / "model.safetensors"))
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
