@@ -25,10 +25,9 @@ from seqil.algorithms.dagger import DAggerConfig, dagger_collector, train_rounds
 from seqil.algorithms.engine import (
     IGNORE_INDEX,
     Prepared,
-    decode_and_score,
+    finish_run,
     pad_batch,
     references_tensor,
-    save_run,
 )
 from seqil.algorithms.rollin import OracleExpert, roll_in
 from seqil.errors import SeqilError
@@ -138,7 +137,7 @@ def collect_lols(
         # The step t_b to learn at: uniform over the states 0..content (stopping included).
         step = (torch.rand(batch, generator=generator) * (content + 1).float()).long()
         step = torch.minimum(step, max_length - 1 + torch.zeros_like(step))
-        decoder = torch.cat([torch.full((batch, 1), start_id), tokens], dim=1)[:, : max_length]
+        decoder = torch.cat([torch.full((batch, 1), start_id), tokens], dim=1)[:, :max_length]
         logits = model(
             input_ids=input_ids, attention_mask=attention, decoder_input_ids=decoder.to(device)
         ).logits.cpu()
@@ -258,13 +257,10 @@ def train(config: AggreVaTeConfig) -> dict[str, Any]:
             f"cost_estimate=exact needs an exact oracle; {oracle_name!r} is approximate "
             "(use rollout or auto)"
         )
-    collector = dagger_collector(config, with_costs=True) if mode == "exact" else lols_collector(
-        config
+    collector = (
+        dagger_collector(config, with_costs=True) if mode == "exact" else lols_collector(config)
     )
     prepared, total_steps = train_rounds(
         config, collector, trainer_kwargs={"soft_temperature": config.temperature}
     )
-    metrics = decode_and_score(prepared)
-    metrics["train_steps"] = float(total_steps)
-    save_run(prepared, config.output_dir, metrics)
-    return metrics
+    return finish_run(prepared, total_steps)

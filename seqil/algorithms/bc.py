@@ -12,10 +12,9 @@ from typing import Any
 from seqil.algorithms.config import ImitationConfig
 from seqil.algorithms.engine import (
     check_not_clobbering,
-    decode_and_score,
+    finish_run,
     make_trainer,
     prepare,
-    save_run,
 )
 
 
@@ -33,7 +32,4 @@ def train(config: BCConfig) -> dict[str, Any]:
     dataset = prepared.train.select_columns(["input_ids", "labels"])
     trainer = make_trainer(prepared, dataset)
     result = trainer.train()
-    metrics = decode_and_score(prepared)
-    metrics["train_steps"] = float(result.global_step)
-    save_run(prepared, config.output_dir, metrics)
-    return metrics
+    return finish_run(prepared, result.global_step)

@@ -65,14 +65,21 @@ class ImitationConfig(Seq2SeqTrainingArguments):
     max_eval_examples: int | None = field(
         default=500, metadata={"help": "evaluate on at most N dev examples (unset: all)"}
     )
-    eval_split: str = field(default="validation", metadata={"help": "the split evaluated at the end"})
+    eval_split: str = field(
+        default="validation", metadata={"help": "the split evaluated at the end"}
+    )
     bag_constrained: bool = field(
         default=True,
         metadata={"help": "descramble: decode only words still left in the source bag"},
     )
-    resume: bool = field(
-        default=False, metadata={"help": "continue the run saved in --output-dir"}
+    task_options: str | None = field(
+        default=None,
+        metadata={
+            "help": "task options as a JSON object, e.g. "
+            '\'{"dev_size": 1000, "test_size": 2000}\' (a mapping in YAML)'
+        },
     )
+    resume: bool = field(default=False, metadata={"help": "continue the run saved in --output-dir"})
     overwrite_output_dir: bool = field(
         default=False, metadata={"help": "replace a finished run in --output-dir"}
     )
@@ -102,6 +109,7 @@ class ImitationConfig(Seq2SeqTrainingArguments):
 
         if self.task not in list_tasks():
             raise SeqilError(f"task: unknown task {self.task!r}; expected one of {list_tasks()}")
+        self.task_kwargs()  # validates the JSON and the option names early
         if self.data and self.dataset:
             raise SeqilError("give data (a local path) or dataset (a hub name), not both")
         if self.tokenizer_kind not in TOKENIZER_KINDS:
@@ -124,9 +132,33 @@ class ImitationConfig(Seq2SeqTrainingArguments):
             self.dataloader_pin_memory = False  # pinning only helps a GPU (and warns without)
 
     @property
-    def source(self) -> str | None:
-        """Where the data comes from: the local path, the hub name or None (default)."""
-        return self.data or self.dataset
+    def source(self) -> str | list[str] | None:
+        """Where the data comes from: local path(s), the hub name, or None (the default).
+
+        ``data`` may list several files or folders separated by commas.
+        """
+        if self.data:
+            parts = [p.strip() for p in self.data.split(",") if p.strip()]
+            return parts if len(parts) > 1 else parts[0]
+        return self.dataset
+
+    def task_kwargs(self) -> dict[str, Any]:
+        """The task options: ``task_options`` parsed, plus ``bag_constrained`` for descramble."""
+        from seqil.tasks import get_task
+
+        options: Any = self.task_options or {}
+        if isinstance(options, str):
+            try:
+                options = json.loads(options)
+            except json.JSONDecodeError as error:
+                raise SeqilError(f"task_options: not valid JSON ({error})") from None
+        if not isinstance(options, dict):
+            raise SeqilError("task_options: expected a JSON object of option names to values")
+        options = dict(options)
+        if self.task == "descramble":
+            options.setdefault("bag_constrained", self.bag_constrained)
+        get_task(self.task, **options)  # unknown or invalid options fail here, clearly
+        return options
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the final config as JSON (what every run folder keeps)."""

@@ -28,10 +28,9 @@ from seqil.algorithms.config import ImitationConfig
 from seqil.algorithms.engine import (
     Prepared,
     check_not_clobbering,
-    decode_and_score,
+    finish_run,
     make_trainer,
     prepare,
-    save_run,
 )
 from seqil.algorithms.rollin import MIXINGS
 from seqil.algorithms.rounds import RoundRecord, RoundStore
@@ -194,7 +193,4 @@ def train_rounds(
 def train(config: DAggerConfig) -> dict[str, Any]:
     """Run DAgger; return the dev metrics of the final policy."""
     prepared, total_steps = train_rounds(config)
-    metrics = decode_and_score(prepared)
-    metrics["train_steps"] = float(total_steps)
-    save_run(prepared, config.output_dir, metrics)
-    return metrics
+    return finish_run(prepared, total_steps)

@@ -69,10 +69,6 @@ class Prepared:
         return mask
 
 
-def _task_options(config: ImitationConfig) -> dict[str, Any]:
-    return {"bag_constrained": config.bag_constrained} if config.task == "descramble" else {}
-
-
 def prepare(config: ImitationConfig, *, model_dir: str | None = None) -> Prepared:
     """Build task, tokenizer, policy and encoded splits from ``config``.
 
@@ -85,7 +81,7 @@ def prepare(config: ImitationConfig, *, model_dir: str | None = None) -> Prepare
     from seqil.tasks import get_task
 
     set_seed(config.seed)  # the initial weights depend on the seed only
-    task = get_task(config.task, **_task_options(config))
+    task = get_task(config.task, **config.task_kwargs())
     train_raw = task.load(config.source, split="train")
     if config.max_train_examples is not None:
         train_raw = train_raw.select(range(min(config.max_train_examples, len(train_raw))))
@@ -136,9 +132,7 @@ def _ensure_task_tokens(task: Any, tokenizer: Any, model: torch.nn.Module) -> No
 
 
 # ---------------------------------------------------------------------- batching
-def pad_batch(
-    rows: Sequence[Sequence[int]], value: int, width: int | None = None
-) -> torch.Tensor:
+def pad_batch(rows: Sequence[Sequence[int]], value: int, width: int | None = None) -> torch.Tensor:
     """[B, max length] LongTensor of ``rows`` right-padded with ``value``."""
     width = max((len(r) for r in rows), default=0) if width is None else width
     out = torch.full((len(rows), width), value, dtype=torch.long)
@@ -360,19 +354,48 @@ def decode_dataset(
     return outputs
 
 
-def decode_and_score(prepared: Prepared, dataset: Any = None, raw: Any = None) -> dict[str, float]:
-    """Greedy free-running decode of the dev split: task metrics, mean oracle loss, and the
-    teacher-forced vs free-running per-token error (``tf_error``, ``fr_error``, their gap)."""
+def evaluate_policy(
+    prepared: Prepared, dataset: Any = None, raw: Any = None
+) -> tuple[dict[str, float], list[dict[str, Any]]]:
+    """Greedy free-running decode of the evaluation split.
+
+    Returns the metrics — the task's, the mean oracle loss and the teacher-forced vs
+    free-running per-token error (``tf_error``, ``fr_error``, ``error_gap``) — and one record
+    per example (source, prediction, references, oracle loss) for paired comparisons.
+    """
     dataset = prepared.eval if dataset is None else dataset
     raw = prepared.eval_raw if raw is None else raw
     outputs = decode_dataset(prepared, dataset)
-    predictions = [prepared.tokenizer.decode(o, skip_special_tokens=True) for o in outputs]
-    metrics = dict(prepared.task.compute_metrics(predictions, [list(r) for r in raw["references"]]))
+    predictions = [prepared.task.decode(o, prepared.tokenizer) for o in outputs]
+    references = [list(r) for r in raw["references"]]
+    metrics = dict(prepared.task.compute_metrics(predictions, references))
     refs = [strip_reference(x, prepared.eos_id, prepared.pad_id) for x in dataset["labels"]]
-    losses = [prepared.oracle.loss(o, r) for o, r in zip(outputs, refs, strict=True)]
+    losses = [float(prepared.oracle.loss(o, r)) for o, r in zip(outputs, refs, strict=True)]
     metrics["oracle_loss"] = float(sum(losses) / max(len(losses), 1))
     metrics.update(token_errors(prepared, dataset, outputs))
     metrics["examples"] = float(len(outputs))
+    records = [
+        {"source": src, "prediction": pred, "references": refs_, "oracle_loss": loss}
+        for src, pred, refs_, loss in zip(
+            raw["source"], predictions, references, losses, strict=True
+        )
+    ]
+    return metrics, records
+
+
+def decode_and_score(prepared: Prepared, dataset: Any = None, raw: Any = None) -> dict[str, float]:
+    """The metrics of :func:`evaluate_policy` alone."""
+    return evaluate_policy(prepared, dataset, raw)[0]
+
+
+def finish_run(
+    prepared: Prepared, train_steps: int, extra: dict[str, float] | None = None
+) -> dict[str, float]:
+    """Evaluate the trained policy, save the run folder, return the metrics."""
+    metrics, records = evaluate_policy(prepared)
+    metrics["train_steps"] = float(train_steps)
+    metrics.update(extra or {})
+    save_run(prepared, prepared.config.output_dir, metrics, records)
     return metrics
 
 
@@ -406,11 +429,15 @@ def token_errors(
         labels = torch.where(
             torch.arange(targets.shape[1])[None, :] <= ref_lengths[:, None], targets, IGNORE_INDEX
         )
-        logits = model(
-            input_ids=input_ids.to(device),
-            attention_mask=(input_ids != pad).long().to(device),
-            labels=labels.to(device),
-        ).logits.float().cpu()
+        logits = (
+            model(
+                input_ids=input_ids.to(device),
+                attention_mask=(input_ids != pad).long().to(device),
+                labels=labels.to(device),
+            )
+            .logits.float()
+            .cpu()
+        )
         for t in range(logits.shape[1]):
             allowed = mask(input_ids, references[:, :t])
             logits[:, t] = logits[:, t].masked_fill(~allowed[:, : logits.shape[-1]], float("-inf"))
@@ -443,9 +470,12 @@ def token_errors(
 
 # ---------------------------------------------------------------------- run folders
 def save_run(
-    prepared: Prepared, output_dir: str | os.PathLike[str], metrics: dict[str, Any]
+    prepared: Prepared,
+    output_dir: str | os.PathLike[str],
+    metrics: dict[str, Any],
+    records: Sequence[dict[str, Any]] = (),
 ) -> Path:
-    """Write model, tokenizer, final config and metrics to ``output_dir`` (atomically each)."""
+    """Write model, tokenizer, final config, metrics and per-example predictions."""
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     prepared.model.save_pretrained(out)
@@ -453,6 +483,13 @@ def save_run(
     # The tokenizer at the top level too, so AutoTokenizer.from_pretrained(run) works.
     prepared.tokenizer.save_pretrained(out)
     write_json_atomic(out / "config.seqil.json", json.loads(prepared.config.to_json_string()))
+    if records:
+        tmp = out / "predictions.jsonl.tmp"
+        with tmp.open("w", encoding="utf-8") as handle:
+            for record in records:
+                handle.write(json.dumps(record, ensure_ascii=False) + "\n")
+        os.replace(tmp, out / "predictions.jsonl")
+    # metrics.json last: its presence marks a finished run.
     write_json_atomic(out / "metrics.json", metrics)
     return out
 

@@ -47,9 +47,9 @@ class OracleExpert:
         self.references = references
         self.reference_lengths = reference_lengths
         self.eos_id = eos_id
-        self._cursor = oracle.cursor(references, reference_lengths) if hasattr(
-            oracle, "cursor"
-        ) else None
+        self._cursor = (
+            oracle.cursor(references, reference_lengths) if hasattr(oracle, "cursor") else None
+        )
         self._seen = 0
 
     def next_actions(self, prefix: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:

@@ -25,10 +25,9 @@ from seqil.algorithms.engine import (
     IGNORE_INDEX,
     Prepared,
     check_not_clobbering,
-    decode_and_score,
+    finish_run,
     make_trainer,
     prepare,
-    save_run,
 )
 from seqil.algorithms.schedules import SCHEDULES, schedule_value
 from seqil.errors import SeqilError
@@ -130,7 +129,9 @@ class MixInputs:
         references = torch.where(valid, labels, prepared.pad_id).cpu()
         tokens = prefix_tokens.cpu()
         # States 0..len-1 of the mixed prefix; the last state's prefix has len-1 tokens.
-        oracle_labels = prepared.oracle.label(tokens, (lengths - 1).clamp(min=0), references, content)
+        oracle_labels = prepared.oracle.label(
+            tokens, (lengths - 1).clamp(min=0), references, content
+        )
         targets = oracle_labels.targets(ignore_index=IGNORE_INDEX)[:, : labels.shape[1]]
         return torch.where(valid.cpu(), targets, IGNORE_INDEX).to(labels.device)
 
@@ -143,8 +144,4 @@ def train(config: ScheduledSamplingConfig) -> dict[str, Any]:
     hook = MixInputs(prepared, config, seed=config.seed)
     trainer = make_trainer(prepared, dataset, batch_hook=hook)
     result = trainer.train()
-    metrics = decode_and_score(prepared)
-    metrics["train_steps"] = float(result.global_step)
-    metrics["final_epsilon"] = float(hook.last_epsilon)
-    save_run(prepared, config.output_dir, metrics)
-    return metrics
+    return finish_run(prepared, result.global_step, {"final_epsilon": float(hook.last_epsilon)})

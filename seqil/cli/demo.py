@@ -1,7 +1,9 @@
-"""``seqil demo``: the expert oracle and a random policy rolled through every environment.
+"""The project's main jobs.
 
-Until the learners exist this is the project's main job: it shows each task's MDP, its
-oracle and its metrics working end to end on the embedded default data.
+- ``seqil demo``: behaviour cloning and DAgger trained side by side on the embedded
+  descrambling data (real English), with their dev metrics and exposure-bias errors;
+- ``seqil rollout``: the expert oracle and a random policy rolled through every task's
+  gymnasium environment — each task's MDP, oracle and metrics end to end, no training.
 """
 
 from __future__ import annotations
@@ -99,5 +101,50 @@ def run_demo(tasks: list[str], episodes: int = 100, split: str = "validation", s
         "\nThe expert's oracle loss is 0 by construction; its text metrics fall short of "
         "perfect only where the reference holds words outside the training vocabulary "
         "(<unk>)."
+    )
+    return results
+
+
+DEMO_SHOWN = ("kendall_tau", "bleu", "exact_match", "oracle_loss", "tf_error", "fr_error")
+
+
+def run_training_demo(
+    epochs: float = 40.0, seed: int = 0, output_dir: str = "runs/demo", threads: int | None = None
+) -> dict[str, dict[str, float]]:
+    """Train BC and DAgger on the default descrambling data and print the comparison."""
+    import time
+
+    from seqil.algorithms import get_algorithm
+    from seqil.algorithms.config import parse_config
+
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+    common = [
+        "--task", "descramble", "--seed", str(seed), "--num-train-epochs", str(epochs),
+        "--learning-rate", "0.003", "--max-eval-examples", "1000", "--disable-tqdm", "true",
+        "--logging-steps", "100000", "--overwrite-output-dir", "true",
+    ]  # fmt: skip
+    per_algo = {"bc": [], "dagger": ["--rounds", "4", "--beta-p", "0.5"]}
+    results: dict[str, dict[str, float]] = {}
+    for algo, extra in per_algo.items():
+        config_class, train = get_algorithm(algo)
+        out = f"{output_dir}/{algo}"
+        config = parse_config(config_class, [*common, *extra, "--output-dir", out], algo=algo)
+        started = time.time()
+        print(f"training {algo} ({epochs:g} epochs' worth of steps) -> {out}", flush=True)
+        results[algo] = train(config)
+        results[algo]["seconds"] = time.time() - started
+    print("\nBC vs DAgger on word descrambling (embedded default data, validation split):")
+    header = f"  {'learner':<8}" + "".join(f"{k:>14}" for k in (*DEMO_SHOWN, "seconds"))
+    print(header)
+    for algo, metrics in results.items():
+        cells = "".join(f"{metrics[k]:>14.4f}" for k in DEMO_SHOWN)
+        print(f"  {algo:<8}{cells}{metrics['seconds']:>14.1f}")
+    print(
+        "\nkendall_tau and bleu: higher is better; oracle_loss (Kendall-tau distance to the "
+        "reference), tf_error / fr_error (per-token disagreement with the oracle on reference "
+        "/ own prefixes): lower is better."
     )
     return results

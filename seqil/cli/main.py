@@ -41,16 +41,29 @@ def _build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser(
         "demo",
+        help="train BC and DAgger on the embedded descrambling data and compare them",
+        description="The main job: behaviour cloning and DAgger trained on the embedded "
+        "descrambling data (real English from CPython's documentation) at equal gradient "
+        "steps; prints their dev metrics and teacher-forced / free-running errors.",
+    )
+    demo.add_argument("--epochs", type=float, default=40.0, help="BC epochs (= step budget)")
+    demo.add_argument("--seed", type=int, default=0, help="random seed")
+    demo.add_argument("--output-dir", default="runs/demo", help="where the two runs go")
+    demo.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    demo.set_defaults(func=_cmd_demo)
+
+    rollout = sub.add_parser(
+        "rollout",
         help="roll the expert oracle (and a random policy) through every task's environment",
         description="Roll the expert oracle and a uniformly random allowed-action policy "
         "through each task's gymnasium environment on its embedded default data, and print "
         "the task metrics each reaches.",
     )
-    demo.add_argument("--tasks", default=",".join(TASKS), help="comma-separated task names")
-    demo.add_argument("--episodes", type=int, default=100, help="episodes per task and policy")
-    demo.add_argument("--split", default="validation", help="split to draw episodes from")
-    demo.add_argument("--seed", type=int, default=0, help="random seed")
-    demo.set_defaults(func=_cmd_demo)
+    rollout.add_argument("--tasks", default=",".join(TASKS), help="comma-separated task names")
+    rollout.add_argument("--episodes", type=int, default=100, help="episodes per task, policy")
+    rollout.add_argument("--split", default="validation", help="split to draw episodes from")
+    rollout.add_argument("--seed", type=int, default=0, help="random seed")
+    rollout.set_defaults(func=_cmd_rollout)
 
     data = sub.add_parser(
         "data",
@@ -140,6 +153,13 @@ def _cmd_data(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    from seqil.cli.demo import run_training_demo
+
+    run_training_demo(args.epochs, seed=args.seed, output_dir=args.output_dir, threads=args.threads)
+    return 0
+
+
+def _cmd_rollout(args: argparse.Namespace) -> int:
     from seqil.cli.demo import run_demo
 
     tasks = [name.strip() for name in args.tasks.split(",") if name.strip()]

@@ -4,7 +4,14 @@ from __future__ import annotations
 
 from seqil.mdp.registration import ENVIRONMENTS, register_environments
 
-__all__ = ["ENVIRONMENTS", "MDPState", "SeqilEnv", "StepResult", "TokenMDP", "register_environments"]
+__all__ = [
+    "ENVIRONMENTS",
+    "MDPState",
+    "SeqilEnv",
+    "StepResult",
+    "TokenMDP",
+    "register_environments",
+]
 
 
 def __getattr__(name: str):  # lazy: torch is imported only when the MDP itself is used

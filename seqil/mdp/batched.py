@@ -205,7 +205,9 @@ class TokenMDP:
             content = self._content_lengths()
             potential = -labels.eos_cost.float()
             after = torch.arange(potential.shape[1])[None, :] > content[:, None]
-            potential = torch.where(after, -self._at_current(labels.eos_cost).float()[:, None], potential)
+            potential = torch.where(
+                after, -self._at_current(labels.eos_cost).float()[:, None], potential
+            )
             return torch.where(live, potential[:, 1:] - potential[:, :-1], 0.0)
         rewards = torch.zeros(state.prefix.shape, dtype=torch.float)
         last = (state.lengths - 1).clamp(min=0)

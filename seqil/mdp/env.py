@@ -81,9 +81,7 @@ class SeqilEnv(gym.Env):
         self.max_source_length = max_source_length or self.task.max_source_length
         self.max_target_length = max_target_length or self.task.max_target_length
         encoded = self.task.encode(dataset, tokenizer)
-        self._sources = [
-            self._strip(ids)[: self.max_source_length] for ids in encoded["input_ids"]
-        ]
+        self._sources = [self._strip(ids)[: self.max_source_length] for ids in encoded["input_ids"]]
         # The reference is the target without its EOS; the oracle wants content tokens.
         self._references = [self._strip(ids, drop_eos=True) for ids in encoded["labels"]]
         self._oracle = self.task.oracle(tokenizer)

@@ -80,7 +80,9 @@ def test_dagger_labels_are_the_oracles(tmp_path: Path) -> None:
     prepared = prepare(config)
     oracle, eos, pad = prepared.oracle, prepared.eos_id, prepared.pad_id
     for round_index in range(config.rounds):
-        data = load_from_disk(str(tmp_path / "run" / "rounds" / f"round-{round_index:03d}" / "data"))
+        data = load_from_disk(
+            str(tmp_path / "run" / "rounds" / f"round-{round_index:03d}" / "data")
+        )
         checked = 0
         by_source = {tuple(r["input_ids"]): r["labels"] for r in prepared.train}
         for row in data:

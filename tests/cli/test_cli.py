@@ -77,7 +77,8 @@ def test_demo_expert_beats_random(capsys: pytest.CaptureFixture[str]) -> None:
     for task in ("descramble", "ner"):
         assert by[task, "expert"].mean_loss == 0.0
         assert by[task, "random"].mean_loss > 0.0
-    assert by["descramble", "expert"].metrics["kendall_tau"] > by["descramble", "random"].metrics[
-        "kendall_tau"
-    ]
+    assert (
+        by["descramble", "expert"].metrics["kendall_tau"]
+        > by["descramble", "random"].metrics["kendall_tau"]
+    )
     assert "oracle loss" in capsys.readouterr().out

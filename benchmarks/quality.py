@@ -1,0 +1,200 @@
+"""Learner quality on real data: BC vs DAgger vs scheduled sampling vs AggreVaTe.
+
+Trains every learner for every seed at equal gradient steps (each run is ``seqil train``
+in its own process; finished runs are skipped, so the script resumes), evaluates on the test
+split, and reports per learner: mean ± std over seeds of the test metrics and of the
+teacher-forced / free-running per-token errors, and against BC a paired bootstrap 95 %
+confidence interval of the test-metric difference: test examples are resampled with
+replacement, the same resample scores the learner and BC of every seed (paired by seed and
+example), and the difference of their corpus values is averaged over seeds.
+
+    python benchmarks/quality.py --task descramble \\
+        --data ../shared/data/sentence_polarity,../shared/data/opennmt_en \\
+        --task-options '{"dev_size": 1000, "test_size": 2000}' --seeds 0,1,2 --jobs 2
+
+``--report-only`` re-reads finished runs without training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ALGOS = ("bc", "dagger", "scheduled_sampling", "aggrevate")
+# The per-example score bootstrapped for each task, and the corpus metrics shown.
+PRIMARY = {"descramble": "kendall_tau", "ner": "span_f1", "summarize": "rougeL"}
+SHOWN = {
+    "descramble": ("kendall_tau", "bleu", "exact_match"),
+    "ner": ("span_f1", "token_accuracy", "exact_match"),
+    "summarize": ("rouge1", "rouge2", "rougeL"),
+}
+ERRORS = ("tf_error", "fr_error", "error_gap")
+
+
+def run_one(args: argparse.Namespace, algo: str, seed: int, extra: Sequence[str]) -> Path:
+    out = Path(args.out) / f"{algo}-seed{seed}"
+    if (out / "metrics.json").exists():
+        return out
+    config = Path(args.configs or f"tasks/{args.task}/configs") / f"{algo}.yaml"
+    cmd = [
+        sys.executable, "-m", "seqil.cli.main", "train", "--algo", algo,
+        "--config", str(config), "--task", args.task, "--output-dir", str(out),
+        "--seed", str(seed), "--eval-split", "test", "--max-eval-examples", str(args.test_size),
+        "--disable-tqdm", "true", "--resume", *extra,
+    ]  # fmt: skip
+    if args.data:
+        cmd += ["--data", args.data]
+    if args.task_options:
+        cmd += ["--task-options", args.task_options]
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.time()
+    with (out / "train.log").open("w", encoding="utf-8") as log:
+        result = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=False)
+    if result.returncode != 0:
+        raise SystemExit(
+            f"{algo} seed {seed} failed (exit {result.returncode}); see {out}/train.log"
+        )
+    print(f"  {algo:<19} seed {seed}: {time.time() - started:7.1f} s", flush=True)
+    return out
+
+
+def per_example_scores(task: str, records: list[dict]) -> np.ndarray:
+    """The primary metric per test example (span F1 as per-sentence counts for the bootstrap)."""
+    from seqil.metrics import get_metric
+
+    if task == "ner":
+        from seqeval.metrics.sequence_labeling import get_entities
+
+        counts = []
+        for r in records:
+            pred = set(get_entities(r["prediction"].split()))
+            gold = set(get_entities(r["references"][0].split()))
+            counts.append((len(pred & gold), len(pred), len(gold)))
+        return np.array(counts, dtype=float)  # [N, 3]: tp, predicted, gold
+    metric = get_metric(PRIMARY[task])
+    return np.array([metric.score(r["prediction"], r["references"]) for r in records])
+
+
+def corpus_value(task: str, scores: np.ndarray) -> float:
+    if task == "ner":
+        tp, predicted, gold = scores.sum(axis=0)
+        return 2 * tp / (predicted + gold) if predicted + gold else 1.0
+    return float(scores.mean())
+
+
+def paired_bootstrap(
+    task: str, learner: list[np.ndarray], baseline: list[np.ndarray], samples: int, seed: int
+) -> tuple[float, float, float]:
+    """Mean difference (learner − BC) of the seed-averaged metric and its 95 % interval."""
+    rng = np.random.default_rng(seed)
+    n = len(learner[0])
+    diffs = []
+    point = np.mean(
+        [
+            corpus_value(task, a) - corpus_value(task, b)
+            for a, b in zip(learner, baseline, strict=True)
+        ]
+    )
+    for _ in range(samples):
+        index = rng.integers(0, n, n)
+        diffs.append(
+            np.mean(
+                [
+                    corpus_value(task, a[index]) - corpus_value(task, b[index])
+                    for a, b in zip(learner, baseline, strict=True)
+                ]
+            )
+        )
+    low, high = np.percentile(diffs, [2.5, 97.5])
+    return float(point), float(low), float(high)
+
+
+def mean_std(values: Sequence[float]) -> str:
+    if len(values) < 2:
+        return f"{values[0]:.4g}"
+    return f"{statistics.mean(values):.4g} ± {statistics.stdev(values):.2g}"
+
+
+def report(args: argparse.Namespace, seeds: list[int], algos: list[str]) -> str:
+    task = args.task
+    metrics = {
+        (a, s): json.loads((Path(args.out) / f"{a}-seed{s}" / "metrics.json").read_text())
+        for a in algos
+        for s in seeds
+    }
+    scores = {}
+    for a in algos:
+        for s in seeds:
+            path = Path(args.out) / f"{a}-seed{s}" / "predictions.jsonl"
+            records = [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines()]
+            scores[a, s] = per_example_scores(task, records)
+    shown = SHOWN[task]
+    lines = [
+        f"| learner | {' | '.join(shown)} | TF error | FR error | gap (FR − TF) | steps | "
+        f"Δ{PRIMARY[task]} vs BC [95 % CI] |",
+        "|---" * (len(shown) + 6) + "|",
+    ]
+    for a in algos:
+        cells = [mean_std([metrics[a, s][k] for s in seeds]) for k in shown]
+        cells += [mean_std([metrics[a, s][k] for s in seeds]) for k in ERRORS]
+        cells.append(f"{statistics.mean(metrics[a, s]['train_steps'] for s in seeds):.0f}")
+        if a == "bc" or "bc" not in algos:
+            cells.append("—")
+        else:
+            point, low, high = paired_bootstrap(
+                task,
+                [scores[a, s] for s in seeds],
+                [scores["bc", s] for s in seeds],
+                args.bootstrap,
+                seed=0,
+            )
+            cells.append(f"{point:+.4f} [{low:+.4f}, {high:+.4f}]")
+        lines.append(f"| {a} | " + " | ".join(cells) + " |")
+    n = len(next(iter(scores.values())))
+    header = (
+        f"{task}: {len(seeds)} seeds ({', '.join(map(str, seeds))}), {n} test examples, "
+        f"{args.bootstrap} bootstrap resamples.\n"
+    )
+    return header + "\n" + "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", required=True, choices=sorted(PRIMARY))
+    parser.add_argument("--data", default=None, help="data path(s), comma-separated")
+    parser.add_argument("--task-options", default=None, help="JSON task options")
+    parser.add_argument("--algos", default=",".join(ALGOS))
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--out", default=None, help="runs folder (default runs/quality-<task>)")
+    parser.add_argument("--configs", default=None, help="folder of <algo>.yaml configs")
+    parser.add_argument("--test-size", type=int, default=2000, help="test examples evaluated")
+    parser.add_argument("--jobs", type=int, default=1, help="runs in parallel")
+    parser.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples")
+    parser.add_argument("--report-only", action="store_true")
+    args, extra = parser.parse_known_args(argv)
+    args.out = args.out or f"runs/quality-{args.task}"
+    seeds = [int(s) for s in args.seeds.split(",")]
+    algos = [a.strip() for a in args.algos.split(",")]
+    if not args.report_only:
+        jobs = [(a, s) for s in seeds for a in algos]
+        print(f"training {len(jobs)} runs into {args.out} ({args.jobs} at a time)", flush=True)
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            list(pool.map(lambda job: run_one(args, job[0], job[1], extra), jobs))
+    text = report(args, seeds, algos)
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    (Path(args.out) / "report.md").write_text(text, encoding="utf-8")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,56 @@
+"""NLP tasks as token-level MDPs: ``get_task(name, **options)`` and ``list_tasks()``.
+
+=============  ===============  ===============================  ==============================
+name           oracle           metrics                          embedded default data
+=============  ===============  ===============================  ==============================
+``ner``        ``hamming``      span_f1, token_accuracy,         synthetic sample (templates;
+                                exact_match                      not real data)
+``descramble`` ``kendall_tau``  bleu, kendall_tau, exact_match   real English: CPython's
+                                                                 documentation sentences
+``summarize``  ``rouge_l``      rouge1, rouge2, rougeL,          constructed sample (pydoc
+                                rougeLsum                        paragraphs, lead sentence)
+=============  ===============  ===============================  ==============================
+
+Each task module's docstring describes its data formats and options; ``Task`` (in
+:mod:`seqil.tasks.base`) the shared interface. Importing this package is cheap: torch,
+datasets and transformers are imported when a task needs them.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from seqil.errors import UnknownNameError
+from seqil.tasks.base import Task, TaskOptions, option_help
+
+_REGISTRY: dict[str, str] = {
+    "ner": "seqil.tasks.ner:NERTask",
+    "descramble": "seqil.tasks.descramble:DescrambleTask",
+    "summarize": "seqil.tasks.summarize:SummarizeTask",
+}
+
+__all__ = ["Task", "TaskOptions", "get_task", "get_task_class", "list_tasks", "option_help"]
+
+
+def list_tasks() -> list[str]:
+    """The registered task names, sorted."""
+    return sorted(_REGISTRY)
+
+
+def get_task_class(name: str) -> type[Task]:
+    """The task class registered as ``name``; UnknownNameError for any other name."""
+    key = str(name).strip().lower()
+    if key not in _REGISTRY:
+        raise UnknownNameError("task", name, _REGISTRY)
+    module, _, attribute = _REGISTRY[key].partition(":")
+    return getattr(importlib.import_module(module), attribute)
+
+
+def get_task(name: str, **options: Any) -> Task:
+    """A new task: ``get_task("descramble", seed=1, bag_constrained=False)``.
+
+    Options are the fields of the task's options dataclass (``option_help(cls.Options)``
+    lists them); an unknown option raises SeqilError.
+    """
+    return get_task_class(name)(**options)

@@ -1,0 +1,441 @@
+"""Named-entity tagging as sequence generation: the output is one tag per source word.
+
+- source: the sentence's words joined by spaces; target: their IOB2 tags joined by spaces;
+  references: ``[target]``; extra columns ``words`` and ``tags`` (lists).
+- Oracle: Hamming loss (exact; DAgger and AggreVaTe coincide). Metrics: ``span_f1``,
+  ``token_accuracy``, ``exact_match``.
+- Tokenizer: word-level, and every tag of :attr:`NERTask.label_names` is exactly one id, so a
+  correct output is exactly one action per source word; the action mask allows the tags while
+  the prefix is shorter than the source and only EOS once it has one tag per word.
+
+Data: CoNLL files (token first, tag last; IOB1 / IOB2 / BIOES converted to IOB2 on load), the
+hub's ``wnut_17`` / ``conll2003`` layouts (``tokens`` + integer ``ner_tags`` with a
+ClassLabel feature), or the embedded default — a small **synthetic** sample generated from
+templates and gazetteers of the six WNUT-17 types (400 train / 100 validation / 100 test
+sentences by default), for smoke runs only: it is not real data.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from seqil.errors import DataFormatError, SeqilError
+from seqil.tasks.base import Task, TaskOptions, make_dataset
+from seqil.tasks.builtin_data import WNUT_LABELS, synthetic_ner
+from seqil.tasks.io import read_conll, require_split_file
+
+if TYPE_CHECKING:
+    import datasets
+    import torch
+
+TAG_SCHEMES = ("iob2", "iob1", "bioes", "auto")
+_PREFIXES = {"iob1": ("B", "I"), "iob2": ("B", "I"), "bioes": ("B", "I", "E", "S")}
+# BIOES -> IOB2 prefix map: a single-token chunk begins, an end continues.
+_BIOES_TO_IOB2 = {"B": "B", "I": "I", "E": "I", "S": "B"}
+
+# Hub data sets with the tokens / ner_tags layout: hub name -> (load_dataset path, config).
+HUB_DATASETS: dict[str, tuple[str, str | None]] = {
+    "wnut_17": ("wnut_17", None),
+    "leondz/wnut_17": ("leondz/wnut_17", None),
+    "conll2003": ("conll2003", None),
+    "eriktks/conll2003": ("eriktks/conll2003", None),
+}
+
+
+@dataclass
+class NEROptions(TaskOptions):
+    """Options of the ``ner`` task."""
+
+    max_source_length: int = field(
+        default=128,
+        metadata={
+            "help": "most source tokens, EOS included: a longer sentence keeps its first "
+            "min(max_source_length, max_target_length) - 1 words and their tags"
+        },
+    )
+    max_target_length: int = field(
+        default=128, metadata={"help": "most target tokens (one tag per word), EOS included"}
+    )
+    tag_scheme: str = field(
+        default="iob2",
+        metadata={
+            "help": "tag scheme of the input files: iob2, iob1, bioes, or auto (bioes if any "
+            "E-/S- tag appears, else iob); everything is converted to IOB2"
+        },
+    )
+    label_names: Sequence[str] | None = field(
+        default=None,
+        metadata={
+            "help": "the IOB2 label set; a tag outside it is an error. None: the labels seen "
+            "in the data loaded so far (the default data: the 13 WNUT-17 labels)"
+        },
+    )
+    words_field: str = field(
+        default="tokens", metadata={"help": "hub data: the column holding each sentence's words"}
+    )
+    tags_field: str = field(
+        default="ner_tags", metadata={"help": "hub data: the column holding each word's tag"}
+    )
+    synthetic_sizes: tuple[int, int, int] = field(
+        default=(400, 100, 100),
+        metadata={"help": "sentences in the synthetic default train / validation / test splits"},
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.tag_scheme = str(self.tag_scheme).lower()
+        if self.tag_scheme not in TAG_SCHEMES:
+            raise SeqilError(
+                f"tag_scheme must be one of {', '.join(TAG_SCHEMES)}, got {self.tag_scheme!r}"
+            )
+        if self.label_names is not None:
+            labels = list(self.label_names)
+            for label in labels:
+                if parse_tag(label, ("B", "I")) is None:
+                    raise SeqilError(f"label_names: {label!r} is not an IOB2 tag (O, B-x, I-x)")
+            self.label_names = tuple(labels)
+        sizes = tuple(self.synthetic_sizes)
+        if len(sizes) != 3 or any(not isinstance(n, int) or n < 1 for n in sizes):
+            raise SeqilError(f"synthetic_sizes must be three positive ints, got {sizes!r}")
+        self.synthetic_sizes = sizes  # type: ignore[assignment]
+
+
+# ---------------------------------------------------------------------------- tag schemes
+
+
+def parse_tag(tag: str, prefixes: Sequence[str]) -> tuple[str, str] | None:
+    """``(prefix, type)`` of a tag (``("O", "")`` for O), or None if it is malformed."""
+    if tag == "O":
+        return "O", ""
+    prefix, dash, kind = tag.partition("-")
+    if not dash or not kind or prefix not in prefixes:
+        return None
+    return prefix, kind
+
+
+def detect_scheme(tags: Iterable[str]) -> str:
+    """``bioes`` if any tag has an E- or S- prefix, else ``iob2`` (IOB1 needs no detection:
+    it converts to IOB2 by the same rule that repairs IOB2, see :func:`to_iob2`)."""
+    for tag in tags:
+        if tag[:2] in ("E-", "S-"):
+            return "bioes"
+    return "iob2"
+
+
+def to_iob2(
+    tags: Sequence[str],
+    scheme: str,
+    where: Sequence[str] | None = None,
+    path: str = "<data>",
+) -> list[str]:
+    """Tags of one sentence in IOB2.
+
+    IOB1 and IOB2 share one rule: an ``I-X`` that does not continue an ``X`` chunk starts one
+    and becomes ``B-X`` (in IOB1 that is the normal case; in IOB2 it is the usual lenient
+    reading, as conlleval and seqeval do). BIOES maps ``S-`` to ``B-`` and ``E-`` to ``I-``
+    first. A malformed tag raises DataFormatError at ``where[i]`` (e.g. ``"line 17"``).
+    """
+    prefixes = _PREFIXES[scheme]
+    out: list[str] = []
+    previous = "O"
+    for i, tag in enumerate(tags):
+        parsed = parse_tag(tag, prefixes)
+        if parsed is None:
+            hint = ""
+            if scheme != "bioes" and parse_tag(tag, _PREFIXES["bioes"]) is not None:
+                hint = " (a BIOES tag: set tag_scheme='bioes' or 'auto')"
+            raise DataFormatError(
+                path,
+                where[i] if where else f"token {i + 1}",
+                f"tag {tag!r} is not a valid {scheme.upper()} tag: expected 'O' or one of "
+                f"{'/'.join(p + '-' for p in prefixes)} followed by an entity type{hint}",
+            )
+        prefix, kind = parsed
+        if prefix == "O":
+            converted = "O"
+        else:
+            if scheme == "bioes":
+                prefix = _BIOES_TO_IOB2[prefix]
+            if prefix == "I" and previous[2:] != kind:
+                prefix = "B"
+            converted = f"{prefix}-{kind}"
+        out.append(converted)
+        previous = converted
+    return out
+
+
+def iob2_label(label: str, scheme: str) -> str:
+    """One label name of a label set in IOB2 (``S-X`` -> ``B-X``, ``E-X`` -> ``I-X``).
+
+    Unlike :func:`to_iob2` there is no sequence here: ``I-X`` stays ``I-X``.
+    """
+    parsed = parse_tag(label, _PREFIXES[scheme])
+    if parsed is None:
+        raise SeqilError(f"label {label!r} is not a valid {scheme.upper()} tag")
+    prefix, kind = parsed
+    if prefix == "O":
+        return "O"
+    if scheme == "bioes":
+        prefix = _BIOES_TO_IOB2[prefix]
+    return f"{prefix}-{kind}"
+
+
+def sort_labels(labels: Iterable[str]) -> list[str]:
+    """``O`` first, then by entity type, ``B-`` before ``I-`` (a stable, readable order)."""
+
+    def key(label: str) -> tuple[int, str, str]:
+        if label == "O":
+            return 0, "", ""
+        prefix, _, kind = label.partition("-")
+        return 1, kind, prefix
+
+    return sorted(set(labels), key=key)
+
+
+# ---------------------------------------------------------------------------- the task
+
+
+class NERTask(Task):
+    """Named-entity tagging; see the module docstring."""
+
+    name = "ner"
+    oracle_name = "hamming"
+    metric_names = ("span_f1", "token_accuracy", "exact_match")
+    Options = NEROptions
+    split_suffixes = (".conll", ".txt", ".tsv", ".iob", ".iob2", ".bio", ".bioes", ".conllu", "")
+    options: NEROptions
+
+    def __init__(self, options: NEROptions | None = None, **kwargs: Any) -> None:
+        super().__init__(options, **kwargs)
+        labels = self.options.label_names
+        self._fixed_labels = labels is not None
+        # A given label set keeps its order (it may mirror a model's id2label); a derived one
+        # is sorted so that it does not depend on the order the data came in.
+        self._labels: list[str] = list(labels) if labels is not None else []
+
+    @property
+    def label_names(self) -> list[str]:
+        """The IOB2 tags: given by the ``label_names`` option, else every tag loaded so far."""
+        return list(self._labels)
+
+    def _observe(self, tags: Iterable[str]) -> None:
+        """Add newly seen tags to the label set (or, with a fixed set, reject them)."""
+        seen = set(tags) - set(self._labels)
+        if not seen:
+            return
+        if self._fixed_labels:
+            raise AssertionError("unchecked tags reached the fixed label set")  # pragma: no cover
+        self._labels = sort_labels([*self._labels, *seen])
+
+    def _check_fixed(self, tag: str, original: str, path: str, where: str) -> None:
+        if tag not in self._labels:
+            shown = f"{original!r}" + (f" (IOB2 {tag!r})" if tag != original else "")
+            raise DataFormatError(
+                path,
+                where,
+                f"tag {shown} is not in the label set: expected one of {', '.join(self._labels)}",
+            )
+
+    def _convert(
+        self, sentences: Sequence[tuple[Sequence[str], Sequence[str], Sequence[str]]], path: str
+    ) -> datasets.Dataset:
+        """``(words, raw tags, where)`` sentences -> the common layout, tags in IOB2."""
+        scheme = self.options.tag_scheme
+        if scheme == "auto":
+            scheme = detect_scheme(t for _, tags, _ in sentences for t in tags)
+        words_col, tags_col = [], []
+        for words, raw, where in sentences:
+            tags = to_iob2(raw, scheme, where, path)
+            if self._fixed_labels:
+                for tag, original, at in zip(tags, raw, where, strict=True):
+                    self._check_fixed(tag, original, path, at)
+            words_col.append(list(words))
+            tags_col.append(tags)
+        self._observe(t for tags in tags_col for t in tags)
+        return make_dataset(
+            {
+                "source": [" ".join(w) for w in words_col],
+                "target": [" ".join(t) for t in tags_col],
+                "references": [[" ".join(t)] for t in tags_col],
+                "words": words_col,
+                "tags": tags_col,
+            },
+            list_columns=("words", "tags"),
+        )
+
+    # ------------------------------------------------------------------ loaders
+    def _load_default(self, split: str) -> datasets.Dataset:
+        """The synthetic sample (IOB2 over the 13 WNUT-17 labels)."""
+        sizes = dict(
+            zip(("train", "validation", "test"), self.options.synthetic_sizes, strict=True)
+        )
+        size = sizes[split]
+        sentences = synthetic_ner(split, size, self.options.seed)
+        if not self._fixed_labels:
+            self._labels = sort_labels([*self._labels, *WNUT_LABELS])
+        rows = [(w, t, [f"sentence {i + 1}"] * len(w)) for i, (w, t) in enumerate(sentences)]
+        return self._convert(rows, "<synthetic ner data>")
+
+    def _load_local(self, paths: list[Path], split: str, encoding: str) -> datasets.Dataset:
+        """CoNLL: a file (read whole, whatever ``split``), several files, or a directory of
+        split files (``train.conll``, ``dev.conll`` / ``validation.conll``, ``test.conll``)."""
+        if len(paths) == 1 and paths[0].is_dir():
+            files = [require_split_file(paths[0], split, self.split_suffixes)]
+        else:
+            files = paths
+        pieces = []
+        for file in files:
+            if file.is_dir():
+                raise SeqilError(f"{file}: a directory inside a list of CoNLL files")
+            sentences = read_conll(file, encoding)
+            if not sentences:
+                raise DataFormatError(str(file), None, "no sentences: expected token/tag lines")
+            rows = [(s.words, s.tags, [f"line {n}" for n in s.lines]) for s in sentences]
+            pieces.append(self._convert(rows, str(file)))
+        return pieces[0] if len(pieces) == 1 else _concatenate(pieces)
+
+    def hub_spec(self, name: str) -> tuple[str, str | None]:
+        return HUB_DATASETS.get(name, (name, None))
+
+    def convert_hub_dataset(
+        self, dataset: datasets.Dataset, name: str | None = None
+    ) -> datasets.Dataset:
+        """A hub split with a words column and a tags column (integers with a ClassLabel
+        feature, as in ``wnut_17`` / ``conll2003``, or strings) -> the common layout."""
+        words_field, tags_field = self.options.words_field, self.options.tags_field
+        label = name or "hub data"
+        for column in (words_field, tags_field):
+            if column not in dataset.column_names:
+                raise SeqilError(
+                    f"{label}: no column {column!r} (columns: {dataset.column_names}); set the "
+                    "words_field / tags_field options"
+                )
+        feature = dataset.features[tags_field]
+        inner = getattr(feature, "feature", None)
+        names = list(inner.names) if hasattr(inner, "names") else None
+        rows = []
+        for index, (words, tags) in enumerate(
+            zip(dataset[words_field], dataset[tags_field], strict=True), start=1
+        ):
+            if len(words) != len(tags):
+                raise DataFormatError(
+                    label, f"row {index}", f"{len(words)} words but {len(tags)} tags"
+                )
+            if names is not None:
+                try:
+                    tags = [names[int(t)] for t in tags]
+                except (IndexError, ValueError, TypeError):
+                    raise DataFormatError(
+                        label, f"row {index}", f"tag ids {tags} outside the ClassLabel {names}"
+                    ) from None
+            rows.append((list(words), [str(t) for t in tags], [f"row {index}"] * len(words)))
+        if names is not None and not self._fixed_labels:
+            # The ClassLabel's names are the data set's label set, seen in this split or not.
+            scheme = self.options.tag_scheme
+            if scheme == "auto":
+                scheme = detect_scheme(names)
+            converted = {iob2_label(n, scheme) for n in names}
+            self._labels = sort_labels([*self._labels, *converted])
+        return self._convert(rows, label)
+
+    # ------------------------------------------------------------------ tokenizer & encoding
+    def training_texts(self, dataset: datasets.Dataset) -> Iterable[str]:
+        """Sources only: the tags are added as extra tokens whether or not they occur."""
+        self._require_columns(dataset, ("source",))
+        return dataset["source"]
+
+    def build_tokenizer(
+        self,
+        dataset: datasets.Dataset,
+        kind: str = "word",
+        vocab_size: int = 8000,
+        min_frequency: int = 1,
+    ) -> Any:
+        """A word-level tokenizer of the source words, every tag exactly one id.
+
+        Only ``kind="word"``: the action mask counts one tag per source token, which a
+        sub-word source would break.
+        """
+        if kind != "word":
+            raise SeqilError(
+                "the ner task needs a word-level tokenizer (kind='word'): its action mask "
+                "allows one tag per source word, so every word must be one token"
+            )
+        if not self._labels:
+            raise SeqilError("the ner task has no label set yet: load data first")
+        from seqil.models.tokenizer import train_tokenizer
+
+        tokenizer = train_tokenizer(
+            self.training_texts(dataset),
+            kind="word",
+            vocab_size=vocab_size,
+            min_frequency=min_frequency,
+            extra_tokens=self._labels,
+        )
+        self.tokenizer = tokenizer
+        return tokenizer
+
+    def _encode_batch(self, batch: dict[str, list], tokenizer: Any) -> dict[str, list]:
+        # Cut words and tags together so that the source and the labels keep one tag per word
+        # (what the action mask and the Hamming oracle assume).
+        keep = min(self.max_source_length, self.max_target_length) - 1
+        sources, targets = [], []
+        for source, target in zip(batch["source"], batch["target"], strict=True):
+            words, tags = source.split(), target.split()
+            if len(words) != len(tags):
+                raise SeqilError(f"{len(words)} words but {len(tags)} tags in {source!r}")
+            sources.append(" ".join(words[:keep]))
+            targets.append(" ".join(tags[:keep]))
+        inputs = tokenizer(sources)
+        labels = tokenizer(text_target=targets)
+        return {
+            "input_ids": inputs["input_ids"],
+            "attention_mask": inputs["attention_mask"],
+            "labels": labels["input_ids"],
+        }
+
+    def tag_ids(self, tokenizer: Any = None) -> list[int]:
+        """The token id of every label, in :attr:`label_names` order."""
+        tokenizer = self._tok(tokenizer)
+        ids = []
+        for label in self._labels:
+            encoded = tokenizer.convert_tokens_to_ids(label)
+            if encoded is None or encoded == tokenizer.unk_token_id:
+                raise SeqilError(
+                    f"tag {label!r} is not a single token of this tokenizer; build it with "
+                    "task.build_tokenizer(train)"
+                )
+            ids.append(int(encoded))
+        return ids
+
+    def _step_mask(
+        self,
+        input_ids: torch.Tensor,
+        prefix: torch.Tensor,
+        length: torch.Tensor,
+        tokenizer: Any,
+        vocab: int,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        key = "ner-tags:" + "\x00".join(self._labels)
+        tags = self._cached_row(
+            key,
+            tokenizer,
+            vocab,
+            input_ids.device,
+            lambda: self._ids_row(self.tag_ids(tokenizer), vocab),
+        )
+        pad, eos = tokenizer.pad_token_id, tokenizer.eos_token_id
+        # NER sources are word-level: the number of words is the number of content tokens.
+        words = ((input_ids != pad) & (input_ids != eos)).sum(dim=1)
+        complete = length >= words
+        allowed = tags.expand(input_ids.shape[0], vocab).clone()
+        return allowed, complete, complete
+
+
+def _concatenate(pieces: list[datasets.Dataset]) -> datasets.Dataset:
+    import datasets
+
+    return datasets.concatenate_datasets(pieces)

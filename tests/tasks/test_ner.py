@@ -1,0 +1,261 @@
+"""The ner task: CoNLL loading and tag schemes, hub layouts, the synthetic default, the
+tokenizer (one id per tag), encoding and the action mask."""
+
+from __future__ import annotations
+
+import datasets
+import pytest
+import torch
+
+from seqil.errors import DataFormatError, SeqilError
+from seqil.tasks import get_task
+from seqil.tasks.builtin_data import WNUT_LABELS
+from seqil.tasks.ner import detect_scheme, iob2_label, sort_labels, to_iob2
+
+CONLL = "Peter B-PER\nBlackburn I-PER\nvisits O\nBonn B-LOC\n\nHi O\nthere O\n"
+
+
+# ---------------------------------------------------------------------------- tag schemes
+def test_iob1_to_iob2() -> None:
+    iob1 = ["I-PER", "I-PER", "B-PER", "O", "I-LOC", "I-ORG", "I-ORG"]
+    assert to_iob2(iob1, "iob1") == ["B-PER", "I-PER", "B-PER", "O", "B-LOC", "B-ORG", "I-ORG"]
+    # Valid IOB2 is unchanged, and the same rule repairs a dangling I-.
+    iob2 = ["B-PER", "I-PER", "B-PER", "O", "B-LOC"]
+    assert to_iob2(iob2, "iob2") == iob2
+    assert to_iob2(["O", "I-LOC"], "iob2") == ["O", "B-LOC"]
+
+
+def test_bioes_to_iob2() -> None:
+    bioes = ["S-PER", "O", "B-LOC", "I-LOC", "E-LOC", "S-LOC", "B-ORG", "E-ORG"]
+    assert to_iob2(bioes, "bioes") == [
+        "B-PER", "O", "B-LOC", "I-LOC", "I-LOC", "B-LOC", "B-ORG", "I-ORG",
+    ]  # fmt: skip
+    assert detect_scheme(bioes) == "bioes" and detect_scheme(["B-X", "I-X"]) == "iob2"
+    assert iob2_label("E-PER", "bioes") == "I-PER" and iob2_label("I-PER", "iob2") == "I-PER"
+
+
+def test_sort_labels() -> None:
+    assert sort_labels(["I-b", "B-b", "O", "B-a"]) == ["O", "B-a", "B-b", "I-b"]
+
+
+def test_bad_tags_name_file_and_line(write) -> None:
+    path = write("bad.conll", "a O\nb X-foo\n")
+    with pytest.raises(DataFormatError) as info:
+        get_task("ner").load(path)
+    assert f"{path}, line 2" in str(info.value) and "X-foo" in str(info.value)
+    bioes = write("bioes.conll", "a O\nb S-PER\n")
+    with pytest.raises(DataFormatError, match=r"line 2.*tag_scheme='bioes'"):
+        get_task("ner").load(bioes)
+    data = get_task("ner", tag_scheme="auto").load(bioes)
+    assert data[0]["tags"] == ["O", "B-PER"]
+    with pytest.raises(DataFormatError, match=r"one column"):
+        get_task("ner").load(write("one.conll", "a O\nb\n"))
+
+
+def test_tag_outside_the_given_label_set(write) -> None:
+    path = write("t.conll", "a O\nb B-PER\n\nc B-LOC\n")
+    task = get_task("ner", label_names=["O", "B-PER", "I-PER"])
+    with pytest.raises(DataFormatError) as info:
+        task.load(path)
+    assert f"{path}, line 4" in str(info.value) and "'B-LOC' is not in the label set" in str(
+        info.value
+    )
+    with pytest.raises(SeqilError, match="not an IOB2 tag"):
+        get_task("ner", label_names=["O", "PER"])
+
+
+# ---------------------------------------------------------------------------- loading
+def test_load_file_layout_and_labels(write) -> None:
+    task = get_task("ner")
+    data = task.load(write("x.conll", CONLL))
+    assert data.column_names == ["source", "target", "references", "words", "tags"]
+    assert data[0]["source"] == "Peter Blackburn visits Bonn"
+    assert data[0]["target"] == "B-PER I-PER O B-LOC"
+    assert data[0]["references"] == ["B-PER I-PER O B-LOC"]
+    assert data[1]["words"] == ["Hi", "there"]
+    assert task.label_names == ["O", "B-LOC", "B-PER", "I-PER"]
+
+
+def test_directory_of_split_files(write, tmp_path) -> None:
+    write("d/train.conll", CONLL)
+    write("d/dev.conll", "a O\n")
+    write("d/test.conll", "b O\n\nc O\n")
+    task = get_task("ner")
+    assert len(task.load(tmp_path / "d", split="train")) == 2
+    assert task.load(tmp_path / "d", split="validation")["source"] == ["a"]
+    assert len(task.load(tmp_path / "d", split="test")) == 2
+    write("e/train.conll", CONLL)
+    with pytest.raises(SeqilError, match="no file for split 'test'"):
+        task.load(tmp_path / "e", split="test")
+    both = task.load([tmp_path / "d" / "dev.conll", tmp_path / "d" / "test.conll"])
+    assert both["source"] == ["a", "b", "c"]
+    with pytest.raises(DataFormatError, match="no sentences"):
+        task.load(write("blank.conll", "\n\n"))
+
+
+def _wnut_like() -> datasets.Dataset:
+    features = datasets.Features(
+        {
+            "id": datasets.Value("string"),
+            "tokens": datasets.Sequence(datasets.Value("string")),
+            "ner_tags": datasets.Sequence(datasets.ClassLabel(names=list(WNUT_LABELS))),
+        }
+    )
+    return datasets.Dataset.from_dict(
+        {
+            "id": ["0", "1"],
+            "tokens": [["Empire", "State", "Building", "!"], ["hi"]],
+            "ner_tags": [[7, 8, 8, 0], [0]],
+        },
+        features=features,
+    )
+
+
+def test_hub_wnut_layout() -> None:
+    task = get_task("ner")
+    data = task.convert_hub_dataset(_wnut_like(), "wnut_17")
+    assert data[0]["target"] == "B-location I-location I-location O"
+    assert data[1]["references"] == ["O"]
+    # The ClassLabel's names are the label set, including types this split lacks.
+    assert task.label_names == sort_labels(WNUT_LABELS)
+
+
+def test_hub_conll2003_layout_through_load(monkeypatch: pytest.MonkeyPatch) -> None:
+    names = ["O", "B-PER", "I-PER", "B-ORG", "I-ORG", "B-LOC", "I-LOC", "B-MISC", "I-MISC"]
+    hub = datasets.Dataset.from_dict(
+        {"tokens": [["EU", "rejects", "German", "call"]], "ner_tags": [[3, 0, 7, 0]]},
+        features=datasets.Features(
+            {
+                "tokens": datasets.Sequence(datasets.Value("string")),
+                "ner_tags": datasets.Sequence(datasets.ClassLabel(names=names)),
+            }
+        ),
+    )
+    calls = []
+
+    def fake_load_dataset(path, name=None, split=None, **kwargs):
+        calls.append((path, name, split))
+        return hub
+
+    monkeypatch.setattr(datasets, "load_dataset", fake_load_dataset)
+    data = get_task("ner").load("conll2003", split="dev")
+    assert calls == [("conll2003", None, "validation")]
+    assert data[0]["target"] == "B-ORG O B-MISC O"
+
+
+def test_hub_errors_are_seqil_errors(monkeypatch: pytest.MonkeyPatch) -> None:
+    def offline(*args, **kwargs):
+        raise ConnectionError("no network")
+
+    monkeypatch.setattr(datasets, "load_dataset", offline)
+    with pytest.raises(SeqilError, match=r"hub data set 'wnut_17'.*no network"):
+        get_task("ner").load("wnut_17")
+    bad = datasets.Dataset.from_dict({"words": [["a"]], "labels": [["O"]]})
+    with pytest.raises(SeqilError, match="words_field"):
+        get_task("ner").convert_hub_dataset(bad)
+    data = get_task("ner", words_field="words", tags_field="labels").convert_hub_dataset(bad)
+    assert data[0]["target"] == "O"
+
+
+def test_synthetic_default() -> None:
+    task = get_task("ner")
+    splits = {s: task.load(split=s) for s in ("train", "validation", "test")}
+    assert {s: len(d) for s, d in splits.items()} == {"train": 400, "validation": 100, "test": 100}
+    assert task.label_names == sort_labels(WNUT_LABELS)
+    again = get_task("ner").load(split="validation")
+    assert again["source"] == splits["validation"]["source"]  # deterministic
+    assert get_task("ner", seed=1).load(split="validation")["source"] != again["source"]
+    tags = {t for row in splits["train"]["tags"] for t in row}
+    assert {t[2:] for t in tags if t != "O"} == {
+        "person", "location", "group", "creative-work", "corporation", "product",
+    }  # fmt: skip
+    for row in splits["train"]:
+        assert len(row["words"]) == len(row["tags"]) == len(row["source"].split())
+    small = get_task("ner", synthetic_sizes=(5, 2, 3)).load(split="test")
+    assert len(small) == 3
+
+
+# ---------------------------------------------------------------------------- tokenizer & mask
+@pytest.fixture(scope="module")
+def trained():
+    task = get_task("ner", max_source_length=8, max_target_length=8)
+    train = task.load(split="train")
+    return task, train, task.build_tokenizer(train)
+
+
+def test_every_tag_is_one_token(trained) -> None:
+    task, _, tok = trained
+    ids = task.tag_ids(tok)
+    assert len(set(ids)) == len(task.label_names) == 13
+    for label, i in zip(task.label_names, ids, strict=True):
+        assert tok(label, add_special_tokens=False)["input_ids"] == [i]
+    with pytest.raises(SeqilError, match="word-level"):
+        task.build_tokenizer(task.load(split="train"), kind="bpe")
+
+
+def test_encode_keeps_one_tag_per_word(trained) -> None:
+    task, train, tok = trained
+    encoded = task.encode(train, tok)
+    for row in encoded:
+        assert len(row["input_ids"]) == len(row["labels"]) <= 8
+        assert row["input_ids"][-1] == row["labels"][-1] == tok.eos_token_id
+        words = min(len(row["words"]), 7)
+        assert task.decode(row["labels"], tok) == " ".join(row["tags"][:words])
+
+
+def test_action_mask(trained) -> None:
+    task, train, tok = trained
+    eos, pad = tok.eos_token_id, tok.pad_token_id
+    tags = torch.tensor(task.tag_ids(tok))
+    word = tok.convert_tokens_to_ids("lol")
+    # Two sources of 3 and 1 words (padded), prefixes of 1 tag (with padding) each.
+    sources = torch.tensor([[word, word, word, eos], [word, eos, pad, pad]])
+    o = tags[0].item()
+    prefix = torch.tensor([[o, pad], [o, pad]])
+    mask = task.action_mask(sources, prefix, tok)
+    assert mask.shape == (2, len(tok)) and mask.dtype == torch.bool
+    assert set(mask[0].nonzero().flatten().tolist()) == set(tags.tolist())  # 1 of 3 tagged
+    assert mask[1].nonzero().flatten().tolist() == [eos]  # 1 of 1 tagged: only EOS
+    empty = task.action_mask(sources, torch.zeros(2, 0, dtype=torch.long), tok)
+    assert not empty[:, eos].any() and empty[:, tags].all() and not empty[:, pad].any()
+    done = task.action_mask(sources, torch.tensor([[o, eos], [o, eos]]), tok)
+    assert (done.sum(1) == 1).all() and done[:, eos].all()
+    wider = task.action_mask(sources, prefix, tok, vocab_size=len(tok) + 5)
+    assert wider.shape[1] == len(tok) + 5 and not wider[:, len(tok) :].any()
+
+
+def test_mask_allows_the_oracle_and_metrics_work(trained) -> None:
+    task, train, tok = trained
+    oracle = task.oracle(tok)
+    encoded = task.encode(train.select(range(20)), tok)
+    predictions = []
+    for row in encoded:
+        reference = row["labels"][:-1]
+        prefix: list[int] = []
+        while True:
+            mask = task.action_mask(torch.tensor([row["input_ids"]]), torch.tensor([prefix]), tok)
+            optimal = oracle.optimal_actions(prefix, reference)
+            assert optimal and all(mask[0, a] for a in optimal)
+            action = min(optimal)
+            if action == tok.eos_token_id:
+                break
+            prefix.append(action)
+        predictions.append(task.decode(prefix, tok))
+    references = [[task.decode(r["labels"], tok)] for r in encoded]
+    scores = task.compute_metrics(predictions, references)
+    assert scores["span_f1"] == 1.0 and scores["token_accuracy"] == 1.0
+    assert scores["exact_match"] == 1.0
+
+
+def test_script_data_sets_fall_back_to_the_parquet_export(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = []
+
+    def fake(path, name=None, split=None, **kwargs):
+        calls.append(kwargs.get("revision"))
+        if "revision" not in kwargs:
+            raise RuntimeError("Dataset scripts are no longer supported, but found wnut_17.py")
+        return _wnut_like()
+
+    monkeypatch.setattr(datasets, "load_dataset", fake)
+    data = get_task("ner").load("wnut_17", split="test")
+    assert calls == [None, "refs/convert/parquet"] and len(data) == 2
