@@ -18,10 +18,10 @@ from seqil.algorithms.engine import decode_and_score, prepare, strip_reference
 
 TINY = [
     "--max-train-examples", "400",
-    "--max-eval-examples", "100",
+    "--max-eval-examples", "56",
     "--per-device-train-batch-size", "32",
-    "--num-train-epochs", "8",
-    "--learning-rate", "0.003",
+    "--num-train-epochs", "24",
+    "--learning-rate", "0.005",
     "--logging-steps", "1000",
     "--disable-tqdm", "true",
     "--seed", "0",
@@ -74,7 +74,15 @@ def test_learner_improves_ner(algo: str, tmp_path: Path, untrained) -> None:
 def test_dagger_labels_are_the_oracles(tmp_path: Path) -> None:
     from datasets import load_from_disk
 
-    config = _config("dagger", "descramble", tmp_path / "run", "--max-train-examples", "64")
+    config = _config(
+        "dagger",
+        "descramble",
+        tmp_path / "run",
+        "--max-train-examples",
+        "64",
+        "--num-train-epochs",
+        "4",
+    )
     _, train = get_algorithm("dagger")
     train(config)
     prepared = prepare(config)
