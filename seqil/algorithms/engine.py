@@ -211,10 +211,11 @@ def soft_targets(
         [B, T] rows of [V] probabilities; rows whose costs are all inf (padding) are 0.
     """
     batch, steps, _ = ref_costs.shape
-    dense = other_cost[:, :, None].expand(batch, steps, vocab_size).clone()
-    index = ref_tokens.clamp(min=0)[:, None, :].expand(batch, steps, -1)
-    costs = torch.where(ref_tokens[:, None, :] >= 0, ref_costs, float("inf"))
-    dense.scatter_reduce_(2, index, costs, reduce="amin", include_self=True)
+    # A spare column V takes the padding; repeated tokens carry equal costs (amin of equals).
+    dense = other_cost[:, :, None].expand(batch, steps, vocab_size + 1).clone()
+    index = ref_tokens.masked_fill(ref_tokens < 0, vocab_size)[:, None, :].expand(batch, steps, -1)
+    dense.scatter_reduce_(2, index, ref_costs.to(dense.dtype), reduce="amin", include_self=False)
+    dense = dense[..., :vocab_size]
     dense[:, :, eos_id] = eos_cost
     # Costs are shifted by their minimum so that exp never underflows on the best token.
     finite = torch.isfinite(dense)
@@ -236,6 +237,63 @@ def soft_cross_entropy(logits: torch.Tensor, targets: torch.Tensor) -> torch.Ten
     log_probs = torch.log_softmax(logits.float(), dim=-1)
     per_position = -(targets * log_probs.masked_fill(targets == 0, 0.0)).sum(-1)
     return per_position[has_target].sum() / has_target.sum().clamp(min=1)
+
+
+def cost_sensitive_loss(
+    logits: torch.Tensor,
+    ref_tokens: torch.Tensor,
+    ref_costs: torch.Tensor,
+    other_cost: torch.Tensor,
+    eos_cost: torch.Tensor,
+    eos_id: int,
+    temperature: float,
+    positions: torch.Tensor,
+) -> torch.Tensor:
+    """−Σ_a p(a | s) log π(a | s) with p ∝ exp(−Q*/τ), without materialising p over V.
+
+    Equal to ``soft_cross_entropy(logits, soft_targets(...))`` (tested), but Q* takes one
+    value per distinct reference token, one for EOS and one shared by the other
+    V − |R| − 1 tokens, so the expectation splits into those three groups; the "other" group
+    needs only Σ_a log π(a) over the vocabulary. Cost: a log-softmax and a gather, as for
+    cross-entropy.
+
+    Args:
+        logits: [B, T, V]; ref_tokens: [B, M] (−1 padding); ref_costs: [B, T, M];
+        other_cost, eos_cost: [B, T]; positions: [B, T] bool, the states to train.
+    """
+    batch, steps, vocab = logits.shape
+    log_probs = torch.log_softmax(logits.float(), dim=-1)
+    width = ref_tokens.shape[1]
+    index = ref_tokens.clamp(min=0)[:, None, :].expand(batch, steps, width)
+    lp_ref = log_probs.gather(2, index)  # [B, T, M]
+    lp_eos = log_probs[..., eos_id]
+    lp_all = log_probs.sum(-1)
+    # Each distinct reference token once: drop padding, EOS and repeats.
+    same = ref_tokens[:, :, None] == ref_tokens[:, None, :]
+    earlier = torch.ones(width, width, dtype=torch.bool, device=logits.device).tril(-1)
+    first = (ref_tokens >= 0) & (ref_tokens != eos_id) & ~(same & earlier).any(-1)
+    costs = ref_costs.float().masked_fill(~first[:, None, :], float("inf"))
+    n_other = (vocab - 1 - first.sum(1)).clamp(min=0)[:, None].float()  # [B, 1]
+    other = torch.where(
+        n_other > 0, other_cost.float(), torch.full_like(other_cost.float(), float("inf"))
+    )
+    eos = eos_cost.float()
+    best = torch.minimum(torch.minimum(costs.amin(-1) if width else eos, eos), other)
+    finite = torch.isfinite(best)
+    best = torch.where(finite, best, torch.zeros_like(best))
+
+    def weight(cost: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+        return torch.where(torch.isfinite(cost), torch.exp(-(cost - shift) / temperature), 0.0)
+
+    w_ref = weight(costs, best[..., None])
+    w_eos = weight(eos, best)
+    w_other = weight(other, best)
+    z = w_ref.sum(-1) + w_eos + n_other * w_other
+    lp_other_sum = lp_all - (lp_ref * first[:, None, :]).sum(-1) - lp_eos
+    expected = (w_ref * lp_ref).sum(-1) + w_eos * lp_eos + w_other * lp_other_sum
+    train = positions & finite & (z > 0)
+    per_state = -expected / z.clamp(min=1e-30)
+    return per_state[train].sum() / train.sum().clamp(min=1)
 
 
 class ImitationTrainer(Seq2SeqTrainer):
@@ -284,10 +342,9 @@ class ImitationTrainer(Seq2SeqTrainer):
                 labels=labels.clamp(min=0)
             )
         outputs = model(**inputs, decoder_input_ids=decoder_input_ids)
-        vocab = outputs.logits.shape[-1]
-        targets = soft_targets(*costs, vocab, self.eos_id, self.soft_temperature)
-        targets = targets * (labels != IGNORE_INDEX)[..., None]
-        loss = soft_cross_entropy(outputs.logits, targets)
+        loss = cost_sensitive_loss(
+            outputs.logits, *costs, self.eos_id, self.soft_temperature, labels != IGNORE_INDEX
+        )
         return (loss, outputs) if return_outputs else loss
 
 

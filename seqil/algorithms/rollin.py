@@ -34,6 +34,9 @@ class Expert(Protocol):
 class OracleExpert:
     """π* from an oracle: the deterministic optimal token (its ``targets()``) at each state.
 
+    Uses the oracle's incremental ``expert_cursor`` (O(M) per step for Hamming and
+    Kendall-τ), fed with the tokens the roll-in appended since the previous query.
+
     Args:
         oracle: a ``seqil.oracles`` oracle.
         references: [B, M] reference ids (padded); reference_lengths: [B].
@@ -43,27 +46,16 @@ class OracleExpert:
     def __init__(
         self, oracle, references: torch.Tensor, reference_lengths: torch.Tensor, eos_id: int
     ) -> None:
-        self.oracle = oracle
-        self.references = references
-        self.reference_lengths = reference_lengths
+        self.cursor = oracle.expert_cursor(references, reference_lengths)
         self.eos_id = eos_id
-        self._cursor = (
-            oracle.cursor(references, reference_lengths) if hasattr(oracle, "cursor") else None
-        )
         self._seen = 0
 
     def next_actions(self, prefix: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
-        if self._cursor is not None:
-            # Incremental: feed the tokens appended since the last call.
-            while self._seen < prefix.shape[1]:
-                self._cursor.advance(prefix[:, self._seen])
-                self._seen += 1
-            targets = self._cursor.targets(ignore_index=-1)
-        else:
-            labels = self.oracle.label(prefix, lengths, self.references, self.reference_lengths)
-            rows = torch.arange(prefix.shape[0])
-            targets = labels.targets(ignore_index=-1)[rows, lengths]
-        return torch.where(targets < 0, torch.full_like(targets, self.eos_id), targets)
+        while self._seen < prefix.shape[1]:
+            # A row is still live at step t when its length grew past t.
+            self.cursor.advance(prefix[:, self._seen], lengths > self._seen)
+            self._seen += 1
+        return self.cursor.actions()
 
 
 @dataclass(frozen=True)
@@ -91,6 +83,33 @@ class Rollin:
     def content_lengths(self, eos_id: int) -> torch.Tensor:
         """[B] output lengths without the final EOS."""
         return self.lengths - self.finished.long()
+
+
+class _CandidateHead(torch.nn.Module):
+    """An output layer that scores only each row's candidate actions.
+
+    With a constrained action set (NER's tags, descrambling's bag) the full projection onto
+    the vocabulary dominates a tiny model's decoder step; scoring the K allowed tokens
+    instead gives the same argmax / sampling distribution over them at K/V of the cost.
+    """
+
+    def __init__(self, head: torch.nn.Linear, candidates: torch.Tensor) -> None:
+        super().__init__()
+        self.head = head
+        self.candidates = candidates  # [B, K]
+
+    def forward(self, hidden: torch.Tensor) -> torch.Tensor:  # [B, 1, d] -> [B, 1, K]
+        weight = self.head.weight[self.candidates]  # [B, K, d]
+        logits = torch.einsum("bsd,bkd->bsk", hidden, weight)
+        if self.head.bias is not None:
+            logits = logits + self.head.bias[self.candidates][:, None, :]
+        return logits
+
+
+def _supports_candidate_head(model: torch.nn.Module) -> bool:
+    # The head must be the model's last operation: BART adds final_logits_bias after it.
+    head = getattr(model, "lm_head", None)
+    return isinstance(head, torch.nn.Linear) and not hasattr(model, "final_logits_bias")
 
 
 def _cache_kwarg(model: torch.nn.Module) -> str:
@@ -161,24 +180,58 @@ def roll_in(
     lengths = torch.zeros(batch, dtype=torch.long, device=device)
     done = torch.zeros(batch, dtype=torch.bool, device=device)
     decoder_input = torch.full((batch, 1), start, dtype=torch.long, device=device)
+    vocab = model.config.vocab_size
+    candidate_head = action_mask is not None and _supports_candidate_head(model)
     for t in range(max_length):
-        outputs = model(
-            encoder_outputs=encoder_outputs,
-            attention_mask=attention_mask,
-            decoder_input_ids=decoder_input,
-            use_cache=True,
-            **{cache_kw: cache},
-        )
-        logits = outputs.logits[:, -1, :].float()
         prefix = tokens[:, :t]
+        if beta >= 1.0 and mixing == "state" and forced is None:
+            # Pure expert roll-in: the learner's action is never used, so skip the decoder.
+            assert expert is not None
+            action = expert.next_actions(prefix, lengths).to(device)
+            action = torch.where(done, torch.full_like(action, pad_id), action)
+            tokens[:, t] = action
+            from_expert[:, t] = ~done
+            lengths += (~done).long()
+            done = done | (action == eos_id)
+            if done.all():
+                tokens, from_expert = tokens[:, : t + 1], from_expert[:, : t + 1]
+                break
+            continue
+        allowed = None
+        candidates = None
         if action_mask is not None:
-            allowed = action_mask(input_ids, prefix).to(device)
+            allowed = action_mask(input_ids, prefix).to(device)[:, :vocab]
+            width = int(allowed.sum(1).max())
+            if candidate_head and 0 < width <= vocab // 4:
+                # Allowed ids first (topk of a 0/1 mask), padded with disallowed ones.
+                candidates = allowed.to(torch.int8).topk(width, dim=1, sorted=True).indices
+        head = model.lm_head if candidates is not None else None
+        if candidates is not None:
+            model.lm_head = _CandidateHead(head, candidates)
+        try:
+            outputs = model(
+                encoder_outputs=encoder_outputs,
+                attention_mask=attention_mask,
+                decoder_input_ids=decoder_input,
+                use_cache=True,
+                **{cache_kw: cache},
+            )
+        finally:
+            if head is not None:
+                model.lm_head = head
+        logits = outputs.logits[:, -1, :].float()
+        if candidates is not None:
+            assert allowed is not None
+            logits = logits.masked_fill(~allowed.gather(1, candidates), float("-inf"))
+        elif allowed is not None:
             logits = logits.masked_fill(~allowed[:, : logits.shape[-1]], float("-inf"))
         if sample:
             probs = torch.softmax(logits / temperature, dim=-1)
             learner = torch.multinomial(probs, 1, generator=generator).squeeze(1)
         else:
             learner = logits.argmax(dim=-1)
+        if candidates is not None:
+            learner = candidates.gather(1, learner[:, None]).squeeze(1)
         if beta > 0:
             assert expert is not None
             take_expert = expert_rows if expert_rows is not None else uniform((batch,)) < beta

@@ -545,6 +545,12 @@ class Oracle(ABC):
             eos_id=self.eos_id,
         )
 
+    def expert_cursor(
+        self, references: torch.Tensor, reference_lengths: torch.Tensor
+    ) -> ExpertCursor:
+        """An incremental expert π* for roll-ins over ``references`` [B, M] (see ExpertCursor)."""
+        return LabelCursor(self, references, reference_lengths)
+
     def state_costs_batch(
         self, prefixes: Sequence[Sequence[int]], references: Sequence[Sequence[int]]
     ) -> list[StateCosts]:
@@ -721,3 +727,51 @@ def _pad(rows: Sequence[list[int]]) -> tuple[torch.Tensor, torch.Tensor]:
     for b, row in enumerate(rows):
         out[b, : len(row)] = torch.tensor(row, dtype=torch.long)
     return out, lengths
+
+
+# --------------------------------------------------------------------------- roll-in expert
+
+
+class ExpertCursor(ABC):
+    """π* during a batched roll-in: the oracle's deterministic action for each row's prefix.
+
+    ``advance(tokens)`` appends one token to every row (``active`` False rows are finished
+    and ignore theirs); ``actions()`` is, per row, :meth:`OracleLabels.targets` of the
+    current state, with ``eos_id`` where the oracle names no token. Oracles whose expert
+    has a cheap incremental form override :meth:`Oracle.expert_cursor`.
+    """
+
+    @abstractmethod
+    def advance(self, tokens: torch.Tensor, active: torch.Tensor | None = None) -> None:
+        """Append ``tokens`` [B] to the rows where ``active`` [B] (default: every row)."""
+
+    @abstractmethod
+    def actions(self) -> torch.Tensor:
+        """LongTensor[B]: the expert's action at every row's current state."""
+
+
+class LabelCursor(ExpertCursor):
+    """The generic cursor: one :meth:`Oracle.label` call over the prefix at each query."""
+
+    def __init__(
+        self, oracle: Oracle, references: torch.Tensor, reference_lengths: torch.Tensor
+    ) -> None:
+        self.oracle = oracle
+        self.references = references
+        self.reference_lengths = reference_lengths
+        batch = references.shape[0]
+        self.prefix = torch.zeros(batch, 0, dtype=torch.long, device=references.device)
+        self.lengths = torch.zeros(batch, dtype=torch.long, device=references.device)
+
+    def advance(self, tokens: torch.Tensor, active: torch.Tensor | None = None) -> None:
+        active = torch.ones_like(tokens, dtype=torch.bool) if active is None else active
+        self.prefix = torch.cat([self.prefix, tokens[:, None]], dim=1)
+        self.lengths = self.lengths + active.long()
+
+    def actions(self) -> torch.Tensor:
+        labels = self.oracle.label(
+            self.prefix, self.lengths, self.references, self.reference_lengths
+        )
+        rows = torch.arange(self.prefix.shape[0], device=self.prefix.device)
+        targets = labels.targets(ignore_index=-1)[rows, self.lengths]
+        return torch.where(targets < 0, torch.full_like(targets, self.oracle.eos_id), targets)

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import torch
 
-from seqil.oracles.base import LabelBatch, Oracle, StateCosts
+from seqil.oracles.base import ExpertCursor, LabelBatch, Oracle, StateCosts
 
 
 class HammingOracle(Oracle):
@@ -27,6 +27,11 @@ class HammingOracle(Oracle):
 
     name = "hamming"
     exact = True
+
+    def expert_cursor(
+        self, references: torch.Tensor, reference_lengths: torch.Tensor
+    ) -> ExpertCursor:
+        return HammingCursor(self.eos_id, references, reference_lengths)
 
     def _loss(self, hypothesis: list[int], reference: list[int]) -> float:
         errors = sum(h != r for h, r in zip(hypothesis, reference, strict=False))
@@ -78,3 +83,23 @@ class HammingOracle(Oracle):
         other = torch.where(before_end, errors + 1, overrun)
         eos = errors + (t - m).abs()
         return ref_costs, other, eos
+
+
+class HammingCursor(ExpertCursor):
+    """Incremental π* for Hamming loss: y*_t while t < m, then EOS, whatever the prefix."""
+
+    def __init__(self, eos_id: int, references: torch.Tensor, reference_lengths: torch.Tensor):
+        self.eos_id = eos_id
+        self.refs = references
+        self.reference_lengths = reference_lengths
+        self.t = torch.zeros_like(reference_lengths)
+
+    def advance(self, tokens: torch.Tensor, active: torch.Tensor | None = None) -> None:
+        self.t = self.t + (1 if active is None else active.long())
+
+    def actions(self) -> torch.Tensor:
+        before_end = self.t < self.reference_lengths
+        if self.refs.shape[1] == 0:
+            return torch.full_like(self.t, self.eos_id)
+        gold = self.refs.gather(1, self.t.clamp(max=self.refs.shape[1] - 1)[:, None]).squeeze(1)
+        return torch.where(before_end, gold, torch.full_like(gold, self.eos_id))

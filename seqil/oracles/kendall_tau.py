@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import torch
 
-from seqil.oracles.base import LabelBatch, Oracle, StateCosts, group_min
+from seqil.oracles.base import ExpertCursor, LabelBatch, Oracle, StateCosts, group_min
 
 
 def kendall_matching(hypothesis: list[int], reference: list[int]) -> tuple[list[int | None], int]:
@@ -61,6 +61,11 @@ class KendallTauOracle(Oracle):
 
     name = "kendall_tau"
     exact = True
+
+    def expert_cursor(
+        self, references: torch.Tensor, reference_lengths: torch.Tensor
+    ) -> ExpertCursor:
+        return KendallTauCursor(self.eos_id, references, reference_lengths)
 
     def _loss(self, hypothesis: list[int], reference: list[int]) -> float:
         matched, count = kendall_matching(hypothesis, reference)
@@ -148,3 +153,34 @@ class KendallTauOracle(Oracle):
         ref_costs = group_min(per_position, batch)
         eos = discordant + weight * (unmatched_hyp + m - n_matched)
         return ref_costs, base + weight, eos
+
+
+class KendallTauCursor(ExpertCursor):
+    """Incremental π* for Kendall-τ: the remaining reference token with the earliest position.
+
+    Keeps, per row, how often each reference token has been emitted; position k is still
+    remaining while its occurrence rank is at least that count. O(M) per step.
+    """
+
+    def __init__(self, eos_id: int, references: torch.Tensor, reference_lengths: torch.Tensor):
+        width = references.shape[1]
+        positions = torch.arange(width, device=references.device)
+        self.eos_id = eos_id
+        self.in_ref = positions[None, :] < reference_lengths[:, None]
+        self.refs = torch.where(self.in_ref, references, -1)
+        same = (self.refs[:, :, None] == self.refs[:, None, :]) & self.in_ref[:, :, None]
+        earlier = torch.ones(width, width, dtype=torch.bool, device=references.device).tril(-1)
+        self.rank = (same & earlier).sum(-1)  # occurrences of y*_k before position k
+        self.emitted = torch.zeros_like(self.rank)  # emitted[b, k]: count of y*_k so far
+
+    def advance(self, tokens: torch.Tensor, active: torch.Tensor | None = None) -> None:
+        hit = self.refs == tokens[:, None]
+        if active is not None:
+            hit &= active[:, None]
+        self.emitted += hit.long()
+
+    def actions(self) -> torch.Tensor:
+        remaining = self.in_ref & (self.rank >= self.emitted)
+        first = remaining.to(torch.uint8).argmax(1)
+        choice = self.refs.gather(1, first[:, None]).squeeze(1)
+        return torch.where(remaining.any(1), choice, torch.full_like(choice, self.eos_id))

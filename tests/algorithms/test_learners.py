@@ -138,3 +138,53 @@ def test_dagger_resume_reproduces_the_uninterrupted_run(tmp_path: Path, monkeypa
     assert a.keys() == b.keys()
     for key in a:
         assert torch.equal(a[key], b[key]), key
+
+
+@pytest.mark.parametrize("rollout", ["expert", "mixture"])
+def test_lols_labels_one_step_with_rollout_costs(rollout: str, tmp_path: Path) -> None:
+    from datasets import load_from_disk
+
+    config = _config(
+        "aggrevate", "descramble", tmp_path / "lols", "--cost-estimate", "rollout",
+        "--candidates", "3", "--rollout", rollout, "--max-train-examples", "64",
+        "--num-train-epochs", "2",
+    )  # fmt: skip
+    _, train = get_algorithm("aggrevate")
+    metrics = train(config)
+    assert metrics["train_steps"] == 4
+    prepared = prepare(config)
+    by_source = {tuple(r["input_ids"]): r["labels"] for r in prepared.train}
+    data = load_from_disk(str(tmp_path / "lols" / "rounds" / "round-001" / "data"))
+    for row in data:
+        labelled = [x for x in row["labels"] if x != -100]
+        assert len(labelled) == 1 and row["labels"][-1] == labelled[0]
+        candidates = row["cost_ref_tokens"]
+        assert len(candidates) == 4  # the learner's top 3 and the oracle's choice
+        t = len(row["labels"]) - 1
+        costs = row["cost_ref"][t * 4 : (t + 1) * 4]
+        assert labelled[0] == candidates[costs.index(min(costs))]
+        if rollout == "expert":  # the expert's completion is exact: costs are Q*
+            reference = strip_reference(by_source[tuple(row["input_ids"])], 1, 0)
+            prefix = row["decoder_input_ids"][1 : t + 1]
+            q = prepared.oracle.cost_to_go(prefix, reference, candidates)
+            assert costs == pytest.approx(q)
+
+
+def test_train_cli_saves_a_loadable_run(tmp_path: Path) -> None:
+    from transformers import AutoModelForSeq2SeqLM, AutoTokenizer
+
+    from seqil.cli.main import main
+
+    out = tmp_path / "cli"
+    code = main(
+        ["train", "--algo", "bc", "--task", "ner", "--output-dir", str(out),
+         "--max-train-examples", "64", "--max-eval-examples", "16", "--num-train-epochs", "1",
+         "--disable-tqdm", "true"]
+    )  # fmt: skip
+    assert code == 0
+    saved = json.loads((out / "config.seqil.json").read_text())
+    assert saved["algo"] == "bc" and saved["task"] == "ner" and saved["max_train_examples"] == 64
+    model = AutoModelForSeq2SeqLM.from_pretrained(out)
+    tokenizer = AutoTokenizer.from_pretrained(out)
+    assert model.config.vocab_size >= len(tokenizer)
+    assert (out / "predictions.jsonl").read_text().count("\n") == 16

@@ -1,0 +1,58 @@
+"""The soft-target losses against hand-computed values and against each other."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from seqil.algorithms.engine import cost_sensitive_loss, soft_cross_entropy, soft_targets
+
+EOS = 1
+
+
+def test_soft_targets_by_hand() -> None:
+    # V = 4: token 2 costs 0, token 3 (a repeat of nothing) costs 1, EOS costs 2, token 0
+    # (outside the reference) costs other = 1.
+    ref_tokens = torch.tensor([[2, 3]])
+    ref_costs = torch.tensor([[[0.0, 1.0]]])
+    other, eos = torch.tensor([[1.0]]), torch.tensor([[2.0]])
+    p = soft_targets(ref_tokens, ref_costs, other, eos, vocab_size=4, eos_id=EOS, temperature=1.0)
+    w = torch.tensor([math.exp(-1), math.exp(-2), 1.0, math.exp(-1)])
+    assert torch.allclose(p[0, 0], w / w.sum())
+
+
+def test_decomposed_loss_equals_dense_cross_entropy() -> None:
+    g = torch.Generator().manual_seed(0)
+    batch, steps, vocab, width = 3, 5, 11, 4
+    logits = torch.randn(batch, steps, vocab, generator=g)
+    ref_tokens = torch.tensor([[2, 5, 2, -1], [3, 4, 6, 7], [-1, -1, -1, -1]])
+    ref_costs = torch.randint(0, 4, (batch, steps, width), generator=g).float()
+    # Repeated tokens carry equal costs, padding inf — as OracleLabels guarantees.
+    ref_costs[0, :, 2] = ref_costs[0, :, 0]
+    ref_costs[0, :, 3] = float("inf")
+    ref_costs[2] = float("inf")
+    other = torch.randint(0, 5, (batch, steps), generator=g).float()
+    eos = torch.randint(0, 5, (batch, steps), generator=g).float()
+    positions = torch.ones(batch, steps, dtype=torch.bool)
+    positions[1, 4] = False
+    for tau in (0.3, 1.0, 4.0):
+        targets = soft_targets(ref_tokens, ref_costs, other, eos, vocab, EOS, tau)
+        targets = targets * positions[..., None]
+        dense = soft_cross_entropy(logits, targets)
+        fast = cost_sensitive_loss(logits, ref_tokens, ref_costs, other, eos, EOS, tau, positions)
+        assert torch.allclose(dense, fast, atol=1e-5), (tau, dense, fast)
+
+
+def test_states_without_finite_costs_are_ignored() -> None:
+    logits = torch.zeros(1, 2, 5)
+    ref_tokens = torch.tensor([[3]])
+    inf = float("inf")
+    ref_costs = torch.tensor([[[inf], [0.0]]])
+    other = torch.tensor([[inf, inf]])
+    eos = torch.tensor([[inf, 1.0]])
+    loss = cost_sensitive_loss(
+        logits, ref_tokens, ref_costs, other, eos, EOS, 1.0, torch.ones(1, 2, dtype=torch.bool)
+    )
+    # Only state 1 counts: p = softmax(-[0, 1]) over {3, EOS}; uniform π gives log 1/5.
+    assert torch.allclose(loss, torch.tensor(math.log(5.0)))
