@@ -1,0 +1,126 @@
+"""Roll-ins: greedy equals ``generate``, β mixes as documented, masks and forcing hold."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from seqil.algorithms.rollin import OracleExpert, roll_in
+from seqil.errors import SeqilError
+from seqil.models import build_default_model
+from seqil.oracles import get_oracle
+
+PAD, EOS, V = 0, 1, 24
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return build_default_model(V, pad_id=PAD, eos_id=EOS).eval()
+
+
+@pytest.fixture(scope="module")
+def batch():
+    g = torch.Generator().manual_seed(1)
+    source = torch.randint(3, V, (6, 7), generator=g)
+    references = torch.randint(3, V, (6, 5), generator=g)
+    return source, torch.ones_like(source), references, torch.tensor([5, 4, 3, 5, 2, 1])
+
+
+def test_greedy_equals_generate(model, batch) -> None:
+    source, mask, _, _ = batch
+    ours = roll_in(model, source, mask, max_length=9, eos_id=EOS, pad_id=PAD)
+    theirs = model.generate(
+        input_ids=source, attention_mask=mask, max_new_tokens=9, do_sample=False
+    )[:, 1:]
+    for row in range(source.shape[0]):
+        n = int(ours.lengths[row])
+        assert ours.tokens[row, :n].tolist() == theirs[row, :n].tolist()
+
+
+def test_beta_one_is_the_expert(model, batch) -> None:
+    source, mask, refs, lengths = batch
+    expert = OracleExpert(get_oracle("hamming", eos_id=EOS), refs, lengths, EOS)
+    out = roll_in(
+        model, source, mask, max_length=9, eos_id=EOS, pad_id=PAD, expert=expert, beta=1.0
+    )
+    for row in range(source.shape[0]):
+        m = int(lengths[row])
+        assert out.tokens[row, : m + 1].tolist() == refs[row, :m].tolist() + [EOS]
+    assert out.from_expert[out.tokens != PAD].all()
+
+
+def test_mixing_per_state_and_per_roll(model, batch) -> None:
+    source, mask, refs, lengths = batch
+    oracle = get_oracle("hamming", eos_id=EOS)
+    kwargs = dict(max_length=9, eos_id=EOS, pad_id=PAD, beta=0.5)
+    g = torch.Generator().manual_seed(3)
+    state = roll_in(
+        model, source, mask, expert=OracleExpert(oracle, refs, lengths, EOS), generator=g, **kwargs
+    )
+    live = torch.arange(state.tokens.shape[1])[None, :] < state.lengths[:, None]
+    share = state.from_expert[live].float().mean()
+    assert 0.2 < share < 0.8  # per token, about half
+    g = torch.Generator().manual_seed(3)
+    roll = roll_in(
+        model, source, mask, expert=OracleExpert(oracle, refs, lengths, EOS), generator=g,
+        mixing="roll", **kwargs,
+    )  # fmt: skip
+    for row in range(source.shape[0]):
+        n = int(roll.lengths[row])
+        flags = roll.from_expert[row, :n]
+        assert flags.all() or not flags.any()  # one policy per sequence
+
+
+def test_mask_and_forced_prefix(model, batch) -> None:
+    source, mask, _, _ = batch
+    allowed_ids = torch.tensor([EOS, 5, 7])
+
+    def only_some(src: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        allowed = torch.zeros(src.shape[0], V, dtype=torch.bool)
+        allowed[:, allowed_ids] = True
+        return allowed
+
+    forced = torch.full((source.shape[0], 2), 9)
+    out = roll_in(
+        model, source, mask, max_length=6, eos_id=EOS, pad_id=PAD, action_mask=only_some,
+        forced=forced, forced_lengths=torch.full((source.shape[0],), 2),
+    )  # fmt: skip
+    assert (out.tokens[:, :2] == 9).all()
+    rest = out.tokens[:, 2:]
+    assert torch.isin(rest[rest != PAD], allowed_ids).all()
+
+
+def test_candidate_head_equals_full_projection(model, batch) -> None:
+    """With few allowed actions the roll-in scores only those; the choice must not change."""
+    source, mask, _, _ = batch
+    g = torch.Generator().manual_seed(5)
+    bag = torch.randint(3, V, (source.shape[0], 4), generator=g)
+
+    def bag_mask(src: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        allowed = torch.zeros(src.shape[0], V, dtype=torch.bool)
+        allowed.scatter_(1, bag, True)
+        allowed[:, EOS] = prefix.shape[1] >= 2
+        return allowed
+
+    fast = roll_in(model, source, mask, max_length=5, eos_id=EOS, pad_id=PAD, action_mask=bag_mask)
+    head = model.lm_head
+    try:
+        model.final_logits_bias = torch.zeros(1, V)  # disables the candidate head
+        slow = roll_in(
+            model, source, mask, max_length=5, eos_id=EOS, pad_id=PAD, action_mask=bag_mask
+        )
+    finally:
+        del model.final_logits_bias
+    assert model.lm_head is head
+    assert torch.equal(fast.tokens, slow.tokens)
+
+
+def test_bad_arguments(model, batch) -> None:
+    source, mask, _, _ = batch
+    with pytest.raises(SeqilError, match="beta"):
+        roll_in(model, source, mask, max_length=3, eos_id=EOS, pad_id=PAD, beta=1.5)
+    with pytest.raises(SeqilError, match="needs an expert"):
+        roll_in(model, source, mask, max_length=3, eos_id=EOS, pad_id=PAD, beta=0.5)
+    with pytest.raises(SeqilError, match="mixing"):
+        roll_in(model, source, mask, max_length=3, eos_id=EOS, pad_id=PAD, mixing="token")
