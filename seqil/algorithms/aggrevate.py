@@ -132,7 +132,7 @@ def collect_lols(
             generator=generator,
         )  # fmt: skip
         tokens = rollin.tokens.cpu()
-        content = rollin.content_lengths(eos).cpu()
+        content = rollin.content_lengths().cpu()
         batch = tokens.shape[0]
         # The step t_b to learn at: uniform over the states 0..content (stopping included).
         step = (torch.rand(batch, generator=generator) * (content + 1).float()).long()
@@ -227,7 +227,7 @@ def rollout_costs(
         forced_lengths=(flat_step + 1).to(source.device),
     )  # fmt: skip
     out_tokens = outputs.tokens.cpu().tolist()
-    out_lengths = outputs.content_lengths(eos).cpu().tolist()
+    out_lengths = outputs.content_lengths().cpu().tolist()
     refs = references.tolist()
     learner_costs = torch.tensor(
         [

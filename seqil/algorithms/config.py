@@ -160,10 +160,6 @@ class ImitationConfig(Seq2SeqTrainingArguments):
         get_task(self.task, **options)  # unknown or invalid options fail here, clearly
         return options
 
-    def save(self, path: str | os.PathLike[str]) -> None:
-        """Write the final config as JSON (what every run folder keeps)."""
-        Path(path).write_text(self.to_json_string(), encoding="utf-8")
-
 
 def parse_config(
     config_class: type[C], args: Sequence[str] = (), yaml_file: str | None = None, **overrides: Any
@@ -202,8 +198,3 @@ def parse_config(
     if rest:
         raise SeqilError(f"unknown option(s) for {config_class.__name__}: {' '.join(rest)}")
     return config
-
-
-def config_to_dict(config: ImitationConfig) -> dict[str, Any]:
-    """The config as plain JSON-able values."""
-    return json.loads(config.to_json_string())

@@ -405,7 +405,7 @@ def decode_dataset(
             action_mask=mask,
             **rollin_options,
         )
-        content = rollin.content_lengths(prepared.eos_id).tolist()
+        content = rollin.content_lengths().tolist()
         tokens = rollin.tokens.cpu().tolist()
         outputs.extend(row[:n] for row, n in zip(tokens, content, strict=True))
     return outputs

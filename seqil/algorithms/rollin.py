@@ -80,7 +80,7 @@ class Rollin:
         if self.lengths.shape != (self.tokens.shape[0],):
             raise SeqilError("lengths must be [B]")
 
-    def content_lengths(self, eos_id: int) -> torch.Tensor:
+    def content_lengths(self) -> torch.Tensor:
         """[B] output lengths without the final EOS."""
         return self.lengths - self.finished.long()
 
