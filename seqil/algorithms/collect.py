@@ -12,7 +12,14 @@ from typing import Any
 
 import torch
 
-from seqil.algorithms.engine import IGNORE_INDEX, Prepared, pad_batch, references_tensor
+from seqil.algorithms.engine import (
+    IGNORE_INDEX,
+    Prepared,
+    length_batches,
+    pad_batch,
+    references_tensor,
+    restore_order,
+)
 from seqil.algorithms.rollin import OracleExpert, roll_in
 
 
@@ -48,8 +55,9 @@ def collect(
     columns: dict[str, list[Any]] = {"input_ids": [], "decoder_input_ids": [], "labels": []}
     if with_costs:
         columns.update(cost_ref_tokens=[], cost_ref=[], cost_other=[], cost_eos=[])
-    for begin in tqdm(range(0, len(dataset), batch_size), desc=desc, leave=False):
-        rows = dataset[begin : begin + batch_size]
+    batches = length_batches(dataset, batch_size)
+    for index in tqdm(batches, desc=desc, leave=False):
+        rows = dataset[index]
         input_ids = pad_batch(rows["input_ids"], prepared.pad_id)
         references, ref_lengths = references_tensor(prepared, rows["labels"])
         expert = OracleExpert(prepared.oracle, references, ref_lengths, prepared.eos_id)
@@ -88,4 +96,5 @@ def collect(
                 columns["cost_ref"].append(labels.ref_costs[i, :n, :m].reshape(-1).tolist())
                 columns["cost_other"].append(labels.other_cost[i, :n].tolist())
                 columns["cost_eos"].append(labels.eos_cost[i, :n].tolist())
-    return Dataset.from_dict(columns)
+    # Back to dataset order, so a round's rows line up with its inputs.
+    return Dataset.from_dict({k: restore_order(batches, v) for k, v in columns.items()})

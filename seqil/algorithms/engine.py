@@ -147,6 +147,27 @@ def strip_reference(labels: Sequence[int], eos_id: int, pad_id: int) -> list[int
     return out[:-1] if out and out[-1] == eos_id else out
 
 
+def length_batches(dataset: Any, batch_size: int) -> list[list[int]]:
+    """Index batches of similar target length (longest first), covering ``dataset`` once.
+
+    A batched decode runs until its longest row ends; grouping rows of similar length (for
+    tagging and bag-constrained descrambling the output length is known exactly) removes the
+    steps that would only decode padding. Ties keep dataset order, so this is deterministic.
+    """
+    lengths = [len(x) for x in dataset["labels"]]
+    order = sorted(range(len(lengths)), key=lambda i: (-lengths[i], i))
+    return [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
+
+
+def restore_order(batches: Sequence[Sequence[int]], rows: Sequence[Any]) -> list[Any]:
+    """``rows`` produced batch by batch over ``batches`` back in dataset order."""
+    out: list[Any] = [None] * len(rows)
+    flat = [i for batch in batches for i in batch]
+    for position, index in enumerate(flat):
+        out[index] = rows[position]
+    return out
+
+
 class Collator:
     """Pads a list of encoded examples into a training batch.
 
@@ -392,8 +413,9 @@ def decode_dataset(
     batch_size = batch_size or prepared.config.per_device_eval_batch_size
     outputs: list[list[int]] = []
     mask = prepared.action_mask()
-    for start in tqdm(range(0, len(dataset), batch_size), desc=desc, leave=False):
-        rows = dataset[start : start + batch_size]
+    batches = length_batches(dataset, batch_size)
+    for index in tqdm(batches, desc=desc, leave=False):
+        rows = dataset[index]
         input_ids = pad_batch(rows["input_ids"], prepared.pad_id).to(device)
         rollin = roll_in(
             model,
@@ -408,7 +430,7 @@ def decode_dataset(
         content = rollin.content_lengths().tolist()
         tokens = rollin.tokens.cpu().tolist()
         outputs.extend(row[:n] for row, n in zip(tokens, content, strict=True))
-    return outputs
+    return restore_order(batches, outputs)
 
 
 def evaluate_policy(
