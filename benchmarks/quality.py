@@ -33,9 +33,9 @@ ALGOS = ("bc", "dagger", "scheduled_sampling", "aggrevate")
 # The per-example score bootstrapped for each task, and the corpus metrics shown.
 PRIMARY = {"descramble": "kendall_tau", "ner": "span_f1", "summarize": "rougeL"}
 SHOWN = {
-    "descramble": ("kendall_tau", "bleu", "exact_match"),
-    "ner": ("span_f1", "token_accuracy", "exact_match"),
-    "summarize": ("rouge1", "rouge2", "rougeL"),
+    "descramble": ("kendall_tau", "bleu", "exact_match", "oracle_loss"),
+    "ner": ("span_f1", "token_accuracy", "exact_match", "oracle_loss"),
+    "summarize": ("rouge1", "rouge2", "rougeL", "oracle_loss"),
 }
 ERRORS = ("tf_error", "fr_error", "error_gap")
 
