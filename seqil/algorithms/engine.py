@@ -221,6 +221,9 @@ def soft_targets(
 ) -> torch.Tensor:
     """Target distribution p(a | s_t) ∝ exp(−Q*(s_t, a) / τ) over the vocabulary.
 
+    The dense reference form (B·T·V memory): training uses ``cost_sensitive_loss``, which
+    computes the same loss without materialising p; tests check the two agree.
+
     AggreVaTeD's cost-sensitive target (Sun et al. 2017, §3) with exact Q*; a small τ
     approaches the hard oracle label, a large one spreads mass over near-optimal tokens.
 
