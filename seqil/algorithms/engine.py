@@ -275,23 +275,19 @@ def cost_sensitive_loss(
 ) -> torch.Tensor:
     """−Σ_a p(a | s) log π(a | s) with p ∝ exp(−Q*/τ), without materialising p over V.
 
-    Equal to ``soft_cross_entropy(logits, soft_targets(...))`` (tested), but Q* takes one
-    value per distinct reference token, one for EOS and one shared by the other
-    V − |R| − 1 tokens, so the expectation splits into those three groups; the "other" group
-    needs only Σ_a log π(a) over the vocabulary. Cost: a log-softmax and a gather, as for
-    cross-entropy.
+    Equal to ``soft_cross_entropy(logits, soft_targets(...))`` in value and gradient
+    (tested), but Q* takes one value per distinct reference token, one for EOS and one
+    shared by the other V − |R| − 1 tokens, so the expectation splits into those three
+    groups; the "other" group needs only Σ_a log π(a) over the vocabulary. The gradient is
+    the cross-entropy one, π − p, written in one dense pass (``_SoftTargetNLL``), so the
+    loss costs what cross-entropy costs.
 
     Args:
         logits: [B, T, V]; ref_tokens: [B, M] (−1 padding); ref_costs: [B, T, M];
         other_cost, eos_cost: [B, T]; positions: [B, T] bool, the states to train.
     """
     batch, steps, vocab = logits.shape
-    log_probs = torch.log_softmax(logits.float(), dim=-1)
     width = ref_tokens.shape[1]
-    index = ref_tokens.clamp(min=0)[:, None, :].expand(batch, steps, width)
-    lp_ref = log_probs.gather(2, index)  # [B, T, M]
-    lp_eos = log_probs[..., eos_id]
-    lp_all = log_probs.sum(-1)
     # Each distinct reference token once: drop padding, EOS and repeats.
     same = ref_tokens[:, :, None] == ref_tokens[:, None, :]
     earlier = torch.ones(width, width, dtype=torch.bool, device=logits.device).tril(-1)
@@ -313,11 +309,69 @@ def cost_sensitive_loss(
     w_eos = weight(eos, best)
     w_other = weight(other, best)
     z = w_ref.sum(-1) + w_eos + n_other * w_other
-    lp_other_sum = lp_all - (lp_ref * first[:, None, :]).sum(-1) - lp_eos
-    expected = (w_ref * lp_ref).sum(-1) + w_eos * lp_eos + w_other * lp_other_sum
     train = positions & finite & (z > 0)
-    per_state = -expected / z.clamp(min=1e-30)
-    return per_state[train].sum() / train.sum().clamp(min=1)
+    # Each trained state weighs 1 / (number of trained states): the mean over states.
+    state_weight = train.float() / train.sum().clamp(min=1)
+    z = z.clamp(min=1e-30)
+    index = ref_tokens.clamp(min=0)[:, None, :].expand(batch, steps, width)
+    return _SoftTargetNLL.apply(
+        logits,
+        index,
+        w_ref / z[..., None],
+        w_eos / z,
+        w_other / z,
+        first[:, None, :].expand(batch, steps, width),
+        eos_id,
+        state_weight,
+    )
+
+
+class _SoftTargetNLL(torch.autograd.Function):
+    """Σ_s c_s · (−Σ_a p_s(a) log softmax(z_s)_a) for the grouped targets p, with the
+    gradient c_s (softmax(z_s) − p_s) computed in place, as cross-entropy does.
+
+    p_s is p_other for every token except the distinct reference tokens (``first``),
+    which take p_ref, and EOS, which takes p_eos; Σ_a p_s(a) is 1 on trained states.
+    Autograd over the grouped expression would build one [B, T, V] gradient per term
+    (gather, sum, log-softmax) and add them; this builds one.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any,
+        logits: torch.Tensor,  # [B, T, V]
+        index: torch.Tensor,  # [B, T, M] reference ids (padding clamped to 0)
+        p_ref: torch.Tensor,  # [B, T, M], 0 where not ``first``
+        p_eos: torch.Tensor,  # [B, T]
+        p_other: torch.Tensor,  # [B, T]
+        first: torch.Tensor,  # [B, T, M] bool
+        eos_id: int,
+        state_weight: torch.Tensor,  # [B, T]
+    ) -> torch.Tensor:
+        vocab = logits.shape[-1]
+        work = logits.detach().float()
+        lse = torch.logsumexp(work, dim=-1)  # [B, T]
+        lp_ref = work.gather(2, index) - lse[..., None]
+        lp_eos = work[..., eos_id] - lse
+        # Σ_a log π(a) = Σ_a z_a − V · lse, subtracted in float64: V · lse is large.
+        lp_all = work.sum(-1).double() - vocab * lse.double()
+        lp_other = (lp_all - (lp_ref * first).sum(-1).double() - lp_eos.double()).float()
+        expected = (p_ref * lp_ref).sum(-1) + p_eos * lp_eos + p_other * lp_other
+        ctx.save_for_backward(logits, index, p_ref, p_eos, p_other, first, state_weight)
+        ctx.eos_id = eos_id
+        return -(state_weight * expected).sum()
+
+    @staticmethod
+    def backward(ctx: Any, grad_output: torch.Tensor):  # type: ignore[override]
+        logits, index, p_ref, p_eos, p_other, first, state_weight = ctx.saved_tensors
+        scale = (state_weight * grad_output)[..., None]  # [B, T, 1]
+        softmax = torch.softmax(logits.detach().float(), dim=-1)
+        # c (softmax − p_other) in one fused pass, then the reference tokens and EOS take
+        # their own target instead of p_other (scatter_add: repeats, first = False, add 0).
+        grad = torch.addcmul(-(p_other[..., None] * scale), softmax, scale, out=softmax)
+        grad.scatter_add_(2, index, -(p_ref - p_other[..., None]) * first * scale)
+        grad[..., ctx.eos_id] -= (p_eos - p_other) * scale[..., 0]
+        return grad.to(logits.dtype), None, None, None, None, None, None, None
 
 
 class ImitationTrainer(Seq2SeqTrainer):

@@ -39,9 +39,18 @@ def test_decomposed_loss_equals_dense_cross_entropy() -> None:
     for tau in (0.3, 1.0, 4.0):
         targets = soft_targets(ref_tokens, ref_costs, other, eos, vocab, EOS, tau)
         targets = targets * positions[..., None]
-        dense = soft_cross_entropy(logits, targets)
-        fast = cost_sensitive_loss(logits, ref_tokens, ref_costs, other, eos, EOS, tau, positions)
+        dense_logits = logits.clone().requires_grad_(True)
+        dense = soft_cross_entropy(dense_logits, targets)
+        fast_logits = logits.clone().requires_grad_(True)
+        fast = cost_sensitive_loss(
+            fast_logits, ref_tokens, ref_costs, other, eos, EOS, tau, positions
+        )
         assert torch.allclose(dense, fast, atol=1e-5), (tau, dense, fast)
+        # The hand-written backward (π − p per state) equals autograd through the dense loss.
+        (2.0 * dense).backward()
+        (2.0 * fast).backward()
+        assert torch.allclose(dense_logits.grad, fast_logits.grad, atol=1e-6), tau
+        assert fast_logits.grad[1, 4].abs().max() == 0  # an untrained state gets no gradient
 
 
 def test_states_without_finite_costs_are_ignored() -> None:
