@@ -54,19 +54,34 @@ class Prepared:
     def pad_id(self) -> int:
         return int(self.tokenizer.pad_token_id)
 
-    def action_mask(self) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
-        """The task's allowed-action mask bound to this tokenizer."""
-        task, tokenizer = self.task, self.tokenizer
-        vocab = self.model.config.vocab_size
+    def action_mask(self) -> TaskActions:
+        """The task's allowed actions bound to this tokenizer and model (see ``TaskActions``)."""
+        return TaskActions(self.task, self.tokenizer, self.model.config.vocab_size)
 
-        def mask(source: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
-            allowed = task.action_mask(source.cpu(), prefix.cpu(), tokenizer)
-            if allowed.shape[1] < vocab:  # the embedding may be padded past the tokenizer
-                pad = allowed.new_zeros(allowed.shape[0], vocab - allowed.shape[1])
-                allowed = torch.cat([allowed, pad], dim=1)
-            return allowed
 
-        return mask
+class TaskActions:
+    """A task's action constraint for roll-ins: called as ``(source, prefix) -> [B, V]``
+    bool (the embedding may be padded past the tokenizer: extra columns are False), plus
+    the candidate form the decoder prefers — ``candidates(source)`` -> ``[B, W]`` or
+    ``None`` and ``candidate_mask(source, prefix, candidates)`` -> ``[B, W]``."""
+
+    def __init__(self, task: Any, tokenizer: Any, vocab_size: int) -> None:
+        self.task, self.tokenizer, self.vocab_size = task, tokenizer, vocab_size
+
+    def __call__(self, source: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        allowed = self.task.action_mask(source.cpu(), prefix.cpu(), self.tokenizer)
+        if allowed.shape[1] < self.vocab_size:
+            pad = allowed.new_zeros(allowed.shape[0], self.vocab_size - allowed.shape[1])
+            allowed = torch.cat([allowed, pad], dim=1)
+        return allowed
+
+    def candidates(self, source: torch.Tensor) -> torch.Tensor | None:
+        return self.task.action_candidates(source.cpu(), self.tokenizer)
+
+    def candidate_mask(
+        self, source: torch.Tensor, prefix: torch.Tensor, candidates: torch.Tensor
+    ) -> torch.Tensor:
+        return self.task.candidate_mask(source.cpu(), prefix.cpu(), candidates, self.tokenizer)
 
 
 def prepare(config: ImitationConfig, *, model_dir: str | None = None) -> Prepared:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import torch
 
@@ -21,6 +21,20 @@ from seqil.errors import SeqilError
 MIXINGS = ("state", "roll")
 
 ActionMaskFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@runtime_checkable
+class CandidateActions(Protocol):
+    """An action mask that also knows, per source, a small fixed set of candidate actions
+    (``seqil.algorithms.engine.TaskActions``): the decoder then scores only those."""
+
+    def __call__(self, source: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor: ...
+
+    def candidates(self, source: torch.Tensor) -> torch.Tensor | None: ...
+
+    def candidate_mask(
+        self, source: torch.Tensor, prefix: torch.Tensor, candidates: torch.Tensor
+    ) -> torch.Tensor: ...
 
 
 class Expert(Protocol):
@@ -182,6 +196,15 @@ def roll_in(
     decoder_input = torch.full((batch, 1), start, dtype=torch.long, device=device)
     vocab = model.config.vocab_size
     candidate_head = action_mask is not None and _supports_candidate_head(model)
+    # A fixed candidate set for the whole roll-in (the task's, when it has one) spares
+    # building a [B, V] mask and selecting its allowed ids at every step.
+    fixed = None
+    if candidate_head and isinstance(action_mask, CandidateActions):
+        fixed = action_mask.candidates(input_ids)
+        if fixed is not None:
+            fixed = fixed.to(device)
+            if fixed.shape[1] > vocab // 4:
+                fixed = None
     for t in range(max_length):
         prefix = tokens[:, :t]
         if beta >= 1.0 and mixing == "state" and forced is None:
@@ -199,7 +222,11 @@ def roll_in(
             continue
         allowed = None
         candidates = None
-        if action_mask is not None:
+        if fixed is not None:
+            assert isinstance(action_mask, CandidateActions)
+            candidates = fixed
+            allowed_candidates = action_mask.candidate_mask(input_ids, prefix, fixed).to(device)
+        elif action_mask is not None:
             allowed = action_mask(input_ids, prefix).to(device)[:, :vocab]
             width = int(allowed.sum(1).max())
             if candidate_head and 0 < width <= vocab // 4:
@@ -221,8 +248,10 @@ def roll_in(
                 model.lm_head = head
         logits = outputs.logits[:, -1, :].float()
         if candidates is not None:
-            assert allowed is not None
-            logits = logits.masked_fill(~allowed.gather(1, candidates), float("-inf"))
+            if fixed is None:
+                assert allowed is not None
+                allowed_candidates = allowed.gather(1, candidates)
+            logits = logits.masked_fill(~allowed_candidates, float("-inf"))
         elif allowed is not None:
             logits = logits.masked_fill(~allowed[:, : logits.shape[-1]], float("-inf"))
         if sample:

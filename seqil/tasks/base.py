@@ -347,6 +347,58 @@ class Task(abc.ABC):
         allowed[:, pad] = False
         return allowed
 
+    def action_candidates(
+        self, input_ids: torch.Tensor, tokenizer: PreTrainedTokenizerBase | None = None
+    ) -> torch.Tensor | None:
+        """``[B, W]`` ids holding every action :meth:`action_mask` can allow for these
+        sources at any step (each id once per row, padded with the pad id), or ``None`` when
+        the task has no such small set.
+
+        A decoder that knows the set up front scores only these W tokens at every step
+        (NER: the tags and EOS; bag-constrained descrambling: the source's distinct tokens
+        and EOS) and asks :meth:`candidate_mask` which of them are allowed.
+        """
+        return None
+
+    def candidate_mask(
+        self,
+        input_ids: torch.Tensor,
+        prefix: torch.Tensor,
+        candidates: torch.Tensor,
+        tokenizer: PreTrainedTokenizerBase | None = None,
+    ) -> torch.Tensor:
+        """``action_mask(input_ids, prefix).gather(1, candidates)`` (tested equal): bool
+        ``[B, W]``, without building the ``[B, V]`` mask when the task knows how."""
+        import torch
+
+        tokenizer = self._tok(tokenizer)
+        input_ids = torch.as_tensor(input_ids).long()
+        prefix = torch.as_tensor(prefix, device=input_ids.device).long()
+        candidates = torch.as_tensor(candidates, device=input_ids.device).long()
+        pad, eos = int(tokenizer.pad_token_id), int(tokenizer.eos_token_id)
+        length = ((prefix != pad) & (prefix != eos)).sum(dim=1)
+        finished = (prefix == eos).any(dim=1) | (length >= self.max_target_length - 1)
+        allowed, may_end, must_end = self._candidate_step_mask(
+            input_ids, prefix, length, candidates, tokenizer
+        )
+        must_end = must_end | finished
+        allowed = allowed & ~must_end[:, None]
+        allowed = torch.where(candidates == eos, (may_end | must_end)[:, None], allowed)
+        return allowed & (candidates != pad)
+
+    def _candidate_step_mask(
+        self,
+        input_ids: torch.Tensor,
+        prefix: torch.Tensor,
+        length: torch.Tensor,
+        candidates: torch.Tensor,
+        tokenizer: Any,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`_step_mask` restricted to ``candidates`` [B, W]; override it to avoid V."""
+        vocab = max(len(tokenizer), int(candidates.max()) + 1 if candidates.numel() else 0)
+        allowed, may_end, must_end = self._step_mask(input_ids, prefix, length, tokenizer, vocab)
+        return allowed.gather(1, candidates), may_end, must_end
+
     @abc.abstractmethod
     def _step_mask(
         self,

@@ -306,6 +306,42 @@ class DescrambleTask(Task):
             "labels": labels,
         }
 
+    def action_candidates(
+        self, input_ids: torch.Tensor, tokenizer: Any = None
+    ) -> torch.Tensor | None:
+        if not self.options.bag_constrained:
+            return None
+        import torch
+
+        tokenizer = self._tok(tokenizer)
+        pad, eos = int(tokenizer.pad_token_id), int(tokenizer.eos_token_id)
+        input_ids = torch.as_tensor(input_ids).long()
+        ids = torch.cat([input_ids, torch.full_like(input_ids[:, :1], eos)], dim=1)
+        ids, _ = ids.sort(dim=1)
+        repeat = torch.zeros_like(ids, dtype=torch.bool)
+        repeat[:, 1:] = ids[:, 1:] == ids[:, :-1]
+        return ids.masked_fill(repeat, pad)
+
+    def _candidate_step_mask(
+        self,
+        input_ids: torch.Tensor,
+        prefix: torch.Tensor,
+        length: torch.Tensor,
+        candidates: torch.Tensor,
+        tokenizer: Any,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if not self.options.bag_constrained:
+            return super()._candidate_step_mask(input_ids, prefix, length, candidates, tokenizer)
+        pad, eos = tokenizer.pad_token_id, tokenizer.eos_token_id
+        # Remaining count of each candidate: its count in the source minus in the prefix.
+        # [B, W, S] and [B, W, t] comparisons: W and t are sentence lengths, not V.
+        left = (candidates[:, :, None] == input_ids[:, None, :]).sum(-1)
+        if prefix.shape[1]:
+            left = left - (candidates[:, :, None] == prefix[:, None, :]).sum(-1)
+        allowed = (left > 0) & (candidates != pad) & (candidates != eos)
+        empty = ~allowed.any(dim=1)
+        return allowed, empty, empty
+
     def _step_mask(
         self,
         input_ids: torch.Tensor,

@@ -435,6 +435,36 @@ class NERTask(Task):
         return allowed, complete, complete
 
 
+    def action_candidates(
+        self, input_ids: torch.Tensor, tokenizer: Any = None
+    ) -> torch.Tensor | None:
+        import torch
+
+        tokenizer = self._tok(tokenizer)
+        input_ids = torch.as_tensor(input_ids)
+        row = torch.tensor(
+            [*self.tag_ids(tokenizer), int(tokenizer.eos_token_id)], device=input_ids.device
+        )
+        return row.expand(input_ids.shape[0], -1)
+
+    def _candidate_step_mask(
+        self,
+        input_ids: torch.Tensor,
+        prefix: torch.Tensor,
+        length: torch.Tensor,
+        candidates: torch.Tensor,
+        tokenizer: Any,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        import torch
+
+        tags = torch.as_tensor(self.tag_ids(tokenizer), device=candidates.device)
+        pad, eos = tokenizer.pad_token_id, tokenizer.eos_token_id
+        words = ((input_ids != pad) & (input_ids != eos)).sum(dim=1)
+        complete = length >= words
+        allowed = (candidates[:, :, None] == tags).any(-1)
+        return allowed, complete, complete
+
+
 def _concatenate(pieces: list[datasets.Dataset]) -> datasets.Dataset:
     import datasets
 

@@ -124,3 +124,43 @@ def test_bad_arguments(model, batch) -> None:
         roll_in(model, source, mask, max_length=3, eos_id=EOS, pad_id=PAD, beta=0.5)
     with pytest.raises(SeqilError, match="mixing"):
         roll_in(model, source, mask, max_length=3, eos_id=EOS, pad_id=PAD, mixing="token")
+
+
+@pytest.mark.parametrize("task_name", ["descramble", "ner"])
+def test_task_candidates_give_the_same_roll_in(task_name) -> None:
+    """A task's fixed candidate set (TaskActions) decodes exactly as its full [B, V] mask
+    (greedy, the expert mixed in); sampled roll-ins stay inside the mask."""
+    from seqil.algorithms.engine import TaskActions, pad_batch
+    from seqil.tasks import get_task
+
+    task = get_task(task_name, max_source_length=12, max_target_length=12)
+    train = task.load(split="train").select(range(16))
+    tok = task.build_tokenizer(train)
+    encoded = task.encode(train, tok)
+    torch.manual_seed(0)
+    net = build_default_model(len(tok), pad_id=tok.pad_token_id, eos_id=tok.eos_token_id).eval()
+    source = pad_batch(encoded["input_ids"], tok.pad_token_id)
+    refs = pad_batch([r[:-1] for r in encoded["labels"]], tok.pad_token_id)
+    ref_lengths = torch.tensor([len(r) - 1 for r in encoded["labels"]])
+    actions = TaskActions(task, tok, net.config.vocab_size)
+    assert actions.candidates(source) is not None
+
+    def full_mask(src: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        return actions(src, prefix)  # a plain function: no candidate form
+
+    def run(mask, sample: bool):
+        return roll_in(
+            net, source, (source != tok.pad_token_id).long(), max_length=12,
+            eos_id=tok.eos_token_id, pad_id=tok.pad_token_id, action_mask=mask,
+            expert=OracleExpert(task.oracle(tok), refs, ref_lengths, tok.eos_token_id),
+            beta=0.3, sample=sample, generator=torch.Generator().manual_seed(7),
+        )  # fmt: skip
+
+    fast, slow = run(actions, False), run(full_mask, False)
+    assert torch.equal(fast.tokens, slow.tokens)
+    assert torch.equal(fast.from_expert, slow.from_expert)
+    sampled = run(actions, True)
+    for row in range(source.shape[0]):
+        for t in range(int(sampled.lengths[row])):
+            allowed = actions(source[row : row + 1], sampled.tokens[row : row + 1, :t])[0]
+            assert allowed[sampled.tokens[row, t]], (row, t)
