@@ -434,7 +434,6 @@ class NERTask(Task):
         allowed = tags.expand(input_ids.shape[0], vocab).clone()
         return allowed, complete, complete
 
-
     def action_candidates(
         self, input_ids: torch.Tensor, tokenizer: Any = None
     ) -> torch.Tensor | None:

@@ -28,7 +28,9 @@ def setting(request):
 def random_prefixes(sources, labels, tok, width, generator):
     """Prefixes mixing reference tokens, source tokens, random ids, pads and EOS."""
     batch = sources.shape[0]
-    pool = torch.cat([sources, labels, torch.randint(0, len(tok), (batch, 8), generator=generator)], 1)
+    pool = torch.cat(
+        [sources, labels, torch.randint(0, len(tok), (batch, 8), generator=generator)], 1
+    )
     pick = torch.randint(0, pool.shape[1], (batch, width), generator=generator)
     prefix = pool.gather(1, pick)
     # Ends some rows early with padding (a finished row in a padded batch).
