@@ -31,9 +31,12 @@ import numpy as np
 
 ALGOS = ("bc", "dagger", "scheduled_sampling", "aggrevate")
 # The per-example score bootstrapped for each task, and the corpus metrics shown.
-PRIMARY = {"descramble": "kendall_tau", "ner": "span_f1", "summarize": "rougeL"}
+# Descrambling is judged on the token order against the encoded reference (per-example
+# ``token_kendall_tau`` in predictions.jsonl): the text τ also charges every <unk> and every
+# word cut by truncation, which no ordering can fix.
+PRIMARY = {"descramble": "token_kendall_tau", "ner": "span_f1", "summarize": "rougeL"}
 SHOWN = {
-    "descramble": ("kendall_tau", "bleu", "exact_match", "oracle_loss"),
+    "descramble": ("token_kendall_tau", "kendall_tau", "bleu", "exact_match", "oracle_loss"),
     "ner": ("span_f1", "token_accuracy", "exact_match", "oracle_loss"),
     "summarize": ("rouge1", "rouge2", "rougeL", "oracle_loss"),
 }
@@ -80,6 +83,8 @@ def per_example_scores(task: str, records: list[dict]) -> np.ndarray:
             gold = set(get_entities(r["references"][0].split()))
             counts.append((len(pred & gold), len(pred), len(gold)))
         return np.array(counts, dtype=float)  # [N, 3]: tp, predicted, gold
+    if PRIMARY[task] in records[0]:  # a per-example token score saved by the run
+        return np.array([r[PRIMARY[task]] for r in records], dtype=float)
     metric = get_metric(PRIMARY[task])
     return np.array([metric.score(r["prediction"], r["references"]) for r in records])
 

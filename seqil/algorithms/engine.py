@@ -523,6 +523,9 @@ def evaluate_policy(
     refs = [strip_reference(x, prepared.eos_id, prepared.pad_id) for x in dataset["labels"]]
     losses = [float(prepared.oracle.loss(o, r)) for o, r in zip(outputs, refs, strict=True)]
     metrics["oracle_loss"] = float(sum(losses) / max(len(losses), 1))
+    scores = prepared.task.token_scores(outputs, refs)
+    for name, values in scores.items():
+        metrics[name] = float(sum(values) / max(len(values), 1))
     metrics.update(token_errors(prepared, dataset, outputs))
     metrics["examples"] = float(len(outputs))
     records = [
@@ -531,6 +534,9 @@ def evaluate_policy(
             raw["source"], predictions, references, losses, strict=True
         )
     ]
+    for name, values in scores.items():
+        for record, value in zip(records, values, strict=True):
+            record[name] = value
     return metrics, records
 
 

@@ -455,6 +455,14 @@ class Task(abc.ABC):
         tokenizer = self._tok(tokenizer)
         return get_oracle(self.oracle_name, eos_id=int(tokenizer.eos_token_id))
 
+    def token_scores(
+        self, outputs: Sequence[Sequence[int]], references: Sequence[Sequence[int]]
+    ) -> dict[str, list[float]]:
+        """Per-example scores on token ids against the *encoded* reference (as the policy
+        sees it: truncated, ``<unk>`` equal to ``<unk>``), next to the text metrics of
+        :meth:`compute_metrics`; EOS is stripped from both. None by default."""
+        return {}
+
     def compute_metrics(
         self, predictions: list[str], references: list[list[str]]
     ) -> dict[str, float]:

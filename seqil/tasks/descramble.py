@@ -306,6 +306,21 @@ class DescrambleTask(Task):
             "labels": labels,
         }
 
+    def token_scores(
+        self, outputs: Sequence[Sequence[int]], references: Sequence[Sequence[int]]
+    ) -> dict[str, list[float]]:
+        """``token_kendall_tau``: Kendall's τ of the token order against the encoded
+        reference. The text metric ``kendall_tau`` counts every ``<unk>`` and every word cut
+        by truncation as misplaced; on token ids only the ordering the policy chose counts
+        (for bag-constrained outputs, τ = 1 − 4·D / (n(n − 1)) with D the oracle loss)."""
+        from seqil.metrics.ordering import kendall_tau
+
+        return {
+            "token_kendall_tau": [
+                kendall_tau(list(o), list(r)) for o, r in zip(outputs, references, strict=True)
+            ]
+        }
+
     def action_candidates(
         self, input_ids: torch.Tensor, tokenizer: Any = None
     ) -> torch.Tensor | None:

@@ -3,6 +3,7 @@ bag-preserving truncation and the bag-constrained action mask."""
 
 from __future__ import annotations
 
+import random
 import subprocess
 import sys
 from collections import Counter
@@ -220,3 +221,18 @@ def test_bpe_keeps_the_bag_and_the_mask_follows_it() -> None:
     row = encoded[0]
     mask = task.action_mask(torch.tensor([row["input_ids"]]), torch.zeros(1, 0, dtype=int), tok)
     assert set(mask[0].nonzero().flatten().tolist()) == set(row["input_ids"][:-1])
+
+
+def test_token_kendall_tau_matches_the_oracle_loss(trained) -> None:
+    task, _, tok = trained
+    oracle = task.oracle(tok)
+    unk = tok.unk_token_id
+    reference = [5, unk, 7, 8, unk, 9]
+    rng = random.Random(0)
+    outputs = [reference, reference[::-1]] + [rng.sample(reference, 6) for _ in range(20)]
+    scores = task.token_scores(outputs, [reference] * len(outputs))["token_kendall_tau"]
+    assert scores[0] == 1.0 and scores[1] < -0.3  # reversed (the two <unk> keep their order)
+    n = len(reference)
+    for output, score in zip(outputs, scores, strict=True):
+        # For a permutation of the bag: τ = 1 − 4 D / (n (n − 1)), D = discordant pairs.
+        assert score == pytest.approx(1 - 4 * oracle.loss(output, reference) / (n * (n - 1)))
