@@ -36,6 +36,49 @@ def _build_parser() -> argparse.ArgumentParser:
     train.add_argument("-h", "--help", action="store_true", help="show the learner's options")
     train.set_defaults(func=_cmd_train)
 
+    evaluate = sub.add_parser(
+        "evaluate",
+        help="evaluate a trained policy for exposure bias (report.json, report.md, plots)",
+        description="Evaluate a policy on a split: task metrics under greedy and beam "
+        "decoding, teacher-forced vs free-running per-token error, per-position error "
+        "curves, error accumulation (AccErr / ExAccErr), recovery rate, oracle regret and "
+        "degeneration. A seqil run folder supplies its task, task options and data.",
+    )
+    evaluate.add_argument("--model", required=True, help="a run folder, saved model or hub name")
+    evaluate.add_argument("--task", default=None, help="task (default: the run's)")
+    evaluate.add_argument("--data", default=None, help="local data path(s), comma-separated")
+    evaluate.add_argument("--dataset", default=None, help="a Hugging Face hub data set name")
+    evaluate.add_argument("--split", default="test", help="train, validation or test")
+    evaluate.add_argument("--beams", default="1", help="beam widths, comma-separated (1,5)")
+    evaluate.add_argument("--max-examples", type=int, default=None, help="first N examples")
+    evaluate.add_argument("--output", default=None, help="report folder (default: none)")
+    evaluate.add_argument(
+        "--teacher", default=None, help="a teacher model: per-step error = KL(teacher ‖ policy)"
+    )
+    evaluate.add_argument("--task-options", default=None, help="JSON task options (override)")
+    evaluate.add_argument("--batch-size", type=int, default=64, help="examples per batch")
+    evaluate.add_argument(
+        "--min-count", type=int, default=10,
+        help="positions with fewer examples are left out of the fit and accumulation",
+    )  # fmt: skip
+    evaluate.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    evaluate.add_argument(
+        "--trust-remote-code", action="store_true", help="run code shipped with a hub model"
+    )
+    evaluate.set_defaults(func=_cmd_evaluate)
+
+    compare = sub.add_parser(
+        "compare",
+        help="compare several evaluation reports side by side",
+        description="Print (and with --output write) the task metrics and exposure-bias "
+        "figures of several `seqil evaluate` reports side by side, and plot their "
+        "free-running error curves together.",
+    )
+    compare.add_argument("reports", nargs="+", help="report folders (or report.json files)")
+    compare.add_argument("--names", default=None, help="column names, comma-separated")
+    compare.add_argument("--output", default=None, help="folder for compare.md and the plot")
+    compare.set_defaults(func=_cmd_compare)
+
     envs = sub.add_parser("envs", help="list the gymnasium environments and their spaces")
     envs.set_defaults(func=_cmd_envs)
 
@@ -117,6 +160,64 @@ def _cmd_train(args: argparse.Namespace) -> int:
     print(f"\n{args.algo} on {config.task} ({config.eval_split}), saved in {config.output_dir}:")
     for key, value in metrics.items():
         print(f"  {key:<24} {value:.4f}")
+    return 0
+
+
+def _parse_beams(text: str) -> list[int]:
+    from seqil.errors import SeqilError
+
+    try:
+        beams = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise SeqilError(f"--beams: expected comma-separated integers, got {text!r}") from None
+    if not beams or min(beams) < 1:
+        raise SeqilError(f"--beams: widths must be >= 1, got {text!r}")
+    return beams
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    import json
+
+    from seqil.errors import SeqilError
+
+    if args.data and args.dataset:
+        raise SeqilError("give --data (a local path) or --dataset (a hub name), not both")
+    beams = _parse_beams(args.beams)
+    options = None
+    if args.task_options:
+        try:
+            options = json.loads(args.task_options)
+        except json.JSONDecodeError as error:
+            raise SeqilError(f"--task-options: not valid JSON ({error})") from None
+        if not isinstance(options, dict):
+            raise SeqilError("--task-options: expected a JSON object")
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    from transformers.utils import logging as hf_logging
+
+    from seqil.evaluation import run_evaluation
+    from seqil.evaluation.report import to_markdown
+
+    hf_logging.set_verbosity_error()
+    report = run_evaluation(
+        args.model, task=args.task, data=args.data, dataset=args.dataset, split=args.split,
+        beams=beams, max_examples=args.max_examples, output=args.output,
+        teacher=args.teacher, task_options=options, batch_size=args.batch_size,
+        min_count=args.min_count, trust_remote_code=args.trust_remote_code,
+    )  # fmt: skip
+    print(to_markdown(report))
+    if args.output:
+        print(f"report written to {args.output}/report.json (and report.md, *.png)")
+    return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from seqil.evaluation.compare import compare_reports
+
+    names = [n.strip() for n in args.names.split(",")] if args.names else None
+    print(compare_reports(args.reports, names=names, output=args.output))
     return 0
 
 

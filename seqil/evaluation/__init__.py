@@ -1,0 +1,142 @@
+"""Exposure-bias evaluation: how much worse a policy does on its own prefixes (DESIGN.md §4).
+
+- :mod:`seqil.evaluation.exposure`: the figures as pure functions of per-state errors;
+- :mod:`seqil.evaluation.evaluate`: the batched teacher-forced / free-running / beam passes;
+- :mod:`seqil.evaluation.report`: ``report.json`` / ``report.md`` / PNG plots;
+- :mod:`seqil.evaluation.policies`: the policy interface (a model, or one written by hand);
+- :func:`run_evaluation`: all of it for a saved model folder (what ``seqil evaluate`` runs).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from seqil.errors import SeqilError
+
+__all__ = ["load_policy", "run_evaluation"]
+
+
+def _run_config(model_dir: str | os.PathLike[str]) -> dict[str, Any]:
+    """The training config saved with a seqil run (``config.seqil.json``), or {}."""
+    path = Path(model_dir) / "config.seqil.json"
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as error:
+        raise SeqilError(f"{path}: not valid JSON ({error.msg}, line {error.lineno})") from None
+
+
+def load_policy(model_dir: str, *, trust_remote_code: bool = False) -> tuple[Any, Any]:
+    """(model, tokenizer) from a seqil run folder, a ``save_pretrained`` folder or a hub name."""
+    from seqil.models import load_model, load_tokenizer
+
+    tokenizer_dir = Path(model_dir) / "tokenizer"
+    tokenizer = load_tokenizer(
+        str(tokenizer_dir if tokenizer_dir.is_dir() else model_dir),
+        trust_remote_code=trust_remote_code,
+    )
+    model = load_model(model_dir, trust_remote_code=trust_remote_code).eval()
+    return model, tokenizer
+
+
+def run_evaluation(
+    model: str,
+    *,
+    task: str | None = None,
+    data: str | None = None,
+    dataset: str | None = None,
+    split: str = "test",
+    beams: Sequence[int] = (1,),
+    max_examples: int | None = None,
+    output: str | None = None,
+    teacher: str | None = None,
+    task_options: dict[str, Any] | None = None,
+    batch_size: int = 64,
+    min_count: int = 10,
+    trust_remote_code: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluate a saved policy on a split and (with ``output``) write the report folder.
+
+    The task, its options and the data default to those saved with a seqil run
+    (``config.seqil.json``), so ``run_evaluation("runs/dagger")`` evaluates a run on the
+    test split of the data it was trained on. Returns the report dict.
+    """
+    import torch
+
+    from seqil.evaluation.evaluate import evaluate_exposure
+    from seqil.evaluation.policies import ModelPolicy
+    from seqil.evaluation.report import build_report, write_report
+    from seqil.tasks import get_task
+
+    started = time.perf_counter()
+    saved = _run_config(model)
+    task_name = task or saved.get("task")
+    if not task_name:
+        raise SeqilError(f"{model} is not a seqil run folder (no config.seqil.json): pass --task")
+    options: dict[str, Any] = {}
+    if task_name == saved.get("task"):
+        raw_options = saved.get("task_options") or {}
+        options.update(json.loads(raw_options) if isinstance(raw_options, str) else raw_options)
+        if task_name == "descramble" and "bag_constrained" in saved:
+            options.setdefault("bag_constrained", saved["bag_constrained"])
+    options.update(task_options or {})
+    if data is None and dataset is None and task_name == saved.get("task"):
+        data, dataset = saved.get("data"), saved.get("dataset")
+    source: Any = None
+    if data:
+        parts = [p.strip() for p in str(data).split(",") if p.strip()]
+        source = parts if len(parts) > 1 else parts[0]
+    elif dataset:
+        source = dataset
+    the_task = get_task(task_name, **options)
+    if max_examples is not None and max_examples < 1:
+        raise SeqilError(f"--max-examples must be >= 1, got {max_examples}")
+    raw = the_task.load(source, split=split)
+    if max_examples is not None:
+        raw = raw.select(range(min(max_examples, len(raw))))
+
+    policy_model, tokenizer = load_policy(model, trust_remote_code=trust_remote_code)
+    encoded = the_task.encode(raw, tokenizer)
+    vocab = int(policy_model.config.vocab_size)
+    teacher_policy = None
+    if teacher is not None:
+        teacher_model, teacher_tokenizer = load_policy(teacher, trust_remote_code=trust_remote_code)
+        if teacher_tokenizer.get_vocab() != tokenizer.get_vocab():
+            raise SeqilError(f"the teacher {teacher} uses another tokenizer than {model}")
+        teacher_policy = ModelPolicy(teacher_model, tokenizer.pad_token_id)
+    with torch.no_grad():
+        result = evaluate_exposure(
+            ModelPolicy(policy_model, tokenizer.pad_token_id),
+            the_task,
+            tokenizer,
+            encoded,
+            raw,
+            beams=beams,
+            teacher=teacher_policy,
+            batch_size=batch_size,
+            vocab_size=vocab,
+            progress=progress,
+        )
+    meta = {
+        "model": str(model),
+        "task": task_name,
+        "task_options": options,
+        "split": split,
+        "data": data or dataset,
+        "teacher": teacher,
+        "beams": sorted(set(int(b) for b in beams)),
+    }
+    report = build_report(
+        result, meta=meta, min_count=min_count, bag_task=task_name == "descramble"
+    )
+    report["seconds"] = time.perf_counter() - started
+    if output:
+        write_report(report, result.records, output)
+    return report

@@ -1,0 +1,164 @@
+"""What the evaluation needs of a policy, for a Hugging Face model and for hand-made ones.
+
+A policy scores every position of given decoder inputs in one pass (``logits``, the
+teacher-forced forward) and decodes free-running (``greedy``; a model also ``beam``).
+:class:`ModelPolicy` wraps any encoder-decoder ``PreTrainedModel`` (KV-cached greedy roll-in,
+``generate`` for beams, both constrained by the task's action mask); :class:`StepwisePolicy`
+is the base for policies written by hand (tests, baselines), which decode by re-scoring the
+whole prefix at each step.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import torch
+
+from seqil.errors import SeqilError
+
+
+class Policy(Protocol):
+    """A policy under evaluation."""
+
+    start_id: int
+
+    def logits(
+        self, input_ids: torch.Tensor, attention_mask: torch.Tensor, decoder_input_ids: torch.Tensor
+    ) -> torch.Tensor:
+        """[B, T, V] scores of the next action after each prefix decoder_input_ids[:, :t+1]."""
+        ...
+
+    def greedy(
+        self, input_ids: torch.Tensor, attention_mask: torch.Tensor, *, actions: Any,
+        max_length: int, eos_id: int, pad_id: int,
+    ) -> list[list[int]]:  # fmt: skip
+        """Masked greedy outputs, EOS stripped (at most ``max_length`` actions, EOS included)."""
+        ...
+
+
+class ModelPolicy:
+    """An encoder-decoder model as a policy.
+
+    Args:
+        model: a ``PreTrainedModel`` with ``get_encoder`` (T5, BART, …).
+        pad_id: used as decoder start when the config names none.
+    """
+
+    def __init__(self, model: torch.nn.Module, pad_id: int) -> None:
+        self.model = model
+        start = getattr(model.config, "decoder_start_token_id", None)
+        self.start_id = int(pad_id if start is None else start)
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    @torch.no_grad()
+    def logits(
+        self, input_ids: torch.Tensor, attention_mask: torch.Tensor, decoder_input_ids: torch.Tensor
+    ) -> torch.Tensor:
+        device = self.device
+        out = self.model(
+            input_ids=input_ids.to(device),
+            attention_mask=attention_mask.to(device),
+            decoder_input_ids=decoder_input_ids.to(device),
+        )
+        return out.logits.float().cpu()
+
+    def greedy(
+        self, input_ids: torch.Tensor, attention_mask: torch.Tensor, *, actions: Any,
+        max_length: int, eos_id: int, pad_id: int,
+    ) -> list[list[int]]:  # fmt: skip
+        from seqil.algorithms.rollin import roll_in
+
+        device = self.device
+        rollin = roll_in(
+            self.model, input_ids.to(device), attention_mask.to(device), max_length=max_length,
+            eos_id=eos_id, pad_id=pad_id, action_mask=actions,
+        )  # fmt: skip
+        content = rollin.content_lengths().tolist()
+        return [row[:n] for row, n in zip(rollin.tokens.cpu().tolist(), content, strict=True)]
+
+    @torch.no_grad()
+    def beam(
+        self, input_ids: torch.Tensor, attention_mask: torch.Tensor, *, actions: Any,
+        max_length: int, eos_id: int, pad_id: int, num_beams: int,
+    ) -> list[list[int]]:  # fmt: skip
+        """Beam search (``generate``) with the task's mask applied to every beam's scores."""
+        from transformers import LogitsProcessor, LogitsProcessorList
+
+        source = input_ids.repeat_interleave(num_beams, dim=0)
+
+        class TaskMask(LogitsProcessor):
+            def __call__(self, decoder_ids: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
+                # decoder_ids start with the decoder-start token, which the mask ignores (pad).
+                allowed = actions(source, decoder_ids[:, 1:].cpu()).to(scores.device)
+                return scores.masked_fill(~allowed[:, : scores.shape[-1]], float("-inf"))
+
+        was_training = self.model.training
+        self.model.eval()
+        device = self.device
+        sequences = self.model.generate(
+            input_ids=input_ids.to(device),
+            attention_mask=attention_mask.to(device),
+            num_beams=num_beams,
+            do_sample=False,
+            max_new_tokens=max_length,
+            early_stopping=True,
+            logits_processor=LogitsProcessorList([TaskMask()]),
+            eos_token_id=eos_id,
+            pad_token_id=pad_id,
+        )
+        if was_training:
+            self.model.train()
+        outputs = []
+        for row in sequences[:, 1:].cpu().tolist():
+            out = []
+            for token in row:
+                if token == eos_id:
+                    break
+                out.append(token)
+            outputs.append(out)
+        return outputs
+
+
+class StepwisePolicy:
+    """Base for hand-written policies: implement ``logits``; greedy decoding re-scores the
+    whole prefix at every step (no cache — meant for small tests and baselines)."""
+
+    start_id: int = 0
+
+    def logits(
+        self, input_ids: torch.Tensor, attention_mask: torch.Tensor, decoder_input_ids: torch.Tensor
+    ) -> torch.Tensor:
+        raise NotImplementedError
+
+    def greedy(
+        self, input_ids: torch.Tensor, attention_mask: torch.Tensor, *, actions: Any,
+        max_length: int, eos_id: int, pad_id: int,
+    ) -> list[list[int]]:  # fmt: skip
+        batch = input_ids.shape[0]
+        tokens = torch.full((batch, 0), pad_id, dtype=torch.long)
+        done = torch.zeros(batch, dtype=torch.bool)
+        for _ in range(max_length):
+            decoder = torch.cat([torch.full((batch, 1), self.start_id), tokens], dim=1)
+            scores = self.logits(input_ids, attention_mask, decoder)[:, -1]
+            allowed = actions(input_ids, tokens)[:, : scores.shape[-1]]
+            action = scores.masked_fill(~allowed, float("-inf")).argmax(-1)
+            action = torch.where(done, torch.full_like(action, pad_id), action)
+            tokens = torch.cat([tokens, action[:, None]], dim=1)
+            done = done | (action == eos_id)
+            if done.all():
+                break
+        outputs = []
+        for row in tokens.tolist():
+            out = []
+            for token in row:
+                if token == eos_id or token == pad_id:
+                    break
+                out.append(token)
+            outputs.append(out)
+        return outputs
+
+    def beam(self, *args: Any, **kwargs: Any) -> list[list[int]]:
+        raise SeqilError(f"{type(self).__name__} decodes greedily only (no beam search)")
