@@ -140,6 +140,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("seqil: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader (head, less) closed the pipe early: not an error of ours.
+        import os
+
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115  (silences the exit-time flush)
+        return 0
 
 
 # ---------------------------------------------------------------------- sub-commands

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from seqil.errors import SeqilError
-from seqil.evaluation.report import load_report, plot_curves
+from seqil.evaluation.report import decode_order, load_report, plot_curves
 
 # (section, key, label) rows of the comparison table, in order.
 ROWS = (
@@ -67,11 +67,7 @@ def compare_reports(
         lines += [f"Note: the reports are on different tasks ({', '.join(map(str, tasks))}).", ""]
     lines += [header, rule]
     lines.append("| examples | " + " | ".join(str(r["examples"]) for r in reports) + " |")
-    decodes: list[str] = []
-    for report in reports:
-        for decode in report["metrics"]:
-            if decode != "beam_1" and decode not in decodes:
-                decodes.append(decode)
+    decodes = decode_order({d for r in reports for d in r["metrics"]})
     for decode in decodes:
         keys: list[str] = []
         for report in reports:

@@ -113,6 +113,18 @@ def build_report(
     return report
 
 
+def decode_order(names: Any) -> list[str]:
+    """Decode names in reading order: greedy, then beams by width (``beam_1`` is greedy)."""
+
+    def key(name: str) -> tuple[int, int, str]:
+        if name == "greedy":
+            return (0, 0, name)
+        width = name.removeprefix("beam_")
+        return (1, int(width), name) if width.isdigit() else (2, 0, name)
+
+    return sorted((n for n in names if n != "beam_1"), key=key)
+
+
 def _fmt(value: Any) -> str:
     if value is None:
         return "—"
@@ -166,7 +178,7 @@ def to_markdown(report: dict[str, Any]) -> str:
         lines.append(f"| {key.replace('_', ' ')} | {_fmt(value)} |")
 
     lines += ["", "## Task metrics per decode", ""]
-    decodes = [k for k in report["metrics"] if k != "beam_1"]
+    decodes = decode_order(report["metrics"])
     keys = [k for k in report["metrics"]["greedy"] if not k.startswith("bleu_")]
     lines.append("| decode | " + " | ".join(keys) + " |")
     lines.append("|---" * (len(keys) + 1) + "|")

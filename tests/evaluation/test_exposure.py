@@ -94,3 +94,13 @@ def test_degeneration_by_hand() -> None:
     assert stats["length_ratio"] == pytest.approx(7 / 5)
     assert stats["out_of_bag_rate"] == pytest.approx(4 / 7)  # 5 once, 6 once allowed
     assert "out_of_bag_rate" not in ex.degeneration(outputs, references)
+
+
+def test_decode_order() -> None:
+    from seqil.evaluation.report import decode_order
+
+    assert decode_order(["beam_10", "beam_5", "greedy", "beam_1"]) == [
+        "greedy",
+        "beam_5",
+        "beam_10",
+    ]
