@@ -17,6 +17,12 @@ ALGORITHMS: dict[str, tuple[str, str]] = {
     "dagger": ("seqil.algorithms.dagger", "DAggerConfig"),
     "scheduled_sampling": ("seqil.algorithms.scheduled_sampling", "ScheduledSamplingConfig"),
     "aggrevate": ("seqil.algorithms.aggrevate", "AggreVaTeConfig"),
+    "reinforce": ("seqil.algorithms.reinforce", "ReinforceConfig"),
+    "scst": ("seqil.algorithms.scst", "SCSTConfig"),
+    "mixed": ("seqil.algorithms.mixed", "MixedConfig"),
+    "gnmt_mixed": ("seqil.algorithms.gnmt_mixed", "GNMTMixedConfig"),
+    "mixer": ("seqil.algorithms.mixer", "MixerConfig"),
+    "bc_rl": ("seqil.algorithms.bc_rl", "BCRLConfig"),
 }
 
 

@@ -1,0 +1,482 @@
+"""Sequence-level RL and mixed ML + RL on the shared engine (DESIGN.md §3).
+
+Every RL learner (``reinforce``, ``scst``, ``mixed``, ``gnmt_mixed``, ``mixer``, ``bc_rl``)
+is this trainer with other settings. A training step:
+
+1. sample y^s ~ π(· | x) for the batch (one batched, KV-cached, task-masked decode;
+   MIXER forces the reference's first m − Δ tokens);
+2. score the samples with the reward set (``rewards.py``): terminal r(y^s), or the
+   return-to-go of potential-based shaping G_t = M(y^s) − M(y^s_<t);
+3. subtract a baseline b: a moving average of the batch mean (REINFORCE, Williams 1992),
+   the reward of the greedy decode of the same input (self-critical, Rennie et al. 2017),
+   the batch mean, or none;
+4. one forward pass over the samples: L_rl = −Σ_t A_t log π(y^s_t | x, y^s_<t) / #tokens
+   (:func:`policy_gradient_loss`), with π the task-masked policy the samples came from;
+5. L = w_rl · L_rl + w_ml · L_ml (+ β_KL · KL(π ‖ π_ref)): Paulus et al. (2017) use
+   w_rl = γ, w_ml = 1 − γ; Wu et al. (2016) w_ml = α, w_rl = 1; L_ml is teacher forcing.
+
+``bc_steps`` > 0 interleaves that many behaviour-cloning steps after every ``rl_steps`` RL
+steps (BC-regularised RL). With ``kl_coef`` = 0 no reference policy is kept.
+
+Logged with the Trainer's loss (means over the logging window): ``reward``, ``reward_std``,
+each reward's own mean, ``baseline``, ``advantage``, ``sample_length``, ``kl`` and the
+gradient norm (the Trainer's ``grad_norm``).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from seqil.algorithms.config import ImitationConfig
+from seqil.algorithms.engine import (
+    IGNORE_INDEX,
+    Collator,
+    ImitationTrainer,
+    Prepared,
+    check_not_clobbering,
+    finish_run,
+    pad_batch,
+    prepare,
+    strip_reference,
+)
+from seqil.algorithms.rewards import RewardSet, parse_reward_spec
+from seqil.algorithms.rollin import CandidateActions, roll_in
+from seqil.errors import SeqilError
+
+BASELINES = ("moving_average", "greedy", "batch_mean", "none")
+SHAPINGS = ("terminal", "potential")
+
+
+@dataclass
+class RLConfig(ImitationConfig):
+    """Options shared by the RL learners (each learner module sets its own defaults)."""
+
+    algo: str = field(default="reinforce", metadata={"help": "the learner"})
+    reward: str = field(
+        default="neg_oracle_loss",
+        metadata={
+            "help": "reward(s): a built-in name (rouge1, rouge2, rougeL, gleu, bleu, chrf, "
+            "span_f1, neg_oracle_loss, …) or module:function (TRL signature), several as "
+            "'rougeL:0.7,gleu:0.3'"
+        },
+    )
+    shaping: str = field(
+        default="terminal",
+        metadata={"help": "terminal reward, or potential-based per-token shaping: potential"},
+    )
+    baseline: str = field(
+        default="moving_average", metadata={"help": f"baseline: {', '.join(BASELINES)}"}
+    )
+    baseline_momentum: float = field(
+        default=0.9, metadata={"help": "moving average: b ← m·b + (1 − m)·mean(r)"}
+    )
+    normalize_advantages: bool = field(
+        default=False,
+        metadata={"help": "divide advantages by their batch std (skipped when it is ~0)"},
+    )
+    sample_temperature: float = field(default=1.0, metadata={"help": "sampling temperature"})
+    rl_weight: float = field(default=1.0, metadata={"help": "weight of L_rl in the loss"})
+    ml_weight: float = field(
+        default=0.0, metadata={"help": "weight of L_ml (teacher forcing) in the loss"}
+    )
+    kl_coef: float = field(
+        default=0.0,
+        metadata={"help": "β of KL(π ‖ π_ref) to the initial policy; 0 keeps no copy"},
+    )
+    rl_steps: int = field(default=1, metadata={"help": "RL steps per cycle (with bc_steps)"})
+    bc_steps: int = field(
+        default=0, metadata={"help": "behaviour-cloning steps after every rl_steps RL steps"}
+    )
+    mixer_delta_start: int = field(
+        default=0, metadata={"help": "MIXER: RL on the last Δ tokens; Δ at step 0 (0: off)"}
+    )
+    mixer_delta_increment: int = field(
+        default=1, metadata={"help": "MIXER: Δ grows by this every mixer_delta_every steps"}
+    )
+    mixer_delta_every: int = field(default=100, metadata={"help": "MIXER: steps per Δ stage"})
+
+    def __post_init__(self) -> None:
+        if self.baseline not in BASELINES:
+            raise SeqilError(f"baseline must be one of {', '.join(BASELINES)}")
+        if self.shaping not in SHAPINGS:
+            raise SeqilError(f"shaping must be one of {', '.join(SHAPINGS)}")
+        if not 0.0 <= self.baseline_momentum < 1.0:
+            raise SeqilError(f"baseline_momentum must be in [0, 1), got {self.baseline_momentum}")
+        if self.sample_temperature <= 0:
+            raise SeqilError("sample_temperature must be > 0")
+        for name in ("rl_weight", "ml_weight", "kl_coef"):
+            if getattr(self, name) < 0:
+                raise SeqilError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.rl_steps < 1 or self.bc_steps < 0:
+            raise SeqilError("rl_steps must be >= 1 and bc_steps >= 0")
+        if self.mixer_delta_start < 0 or self.mixer_delta_increment < 0:
+            raise SeqilError("mixer_delta_start and mixer_delta_increment must be >= 0")
+        if self.mixer_delta_every < 1:
+            raise SeqilError("mixer_delta_every must be >= 1")
+        parse_reward_spec(self.reward)  # a malformed spec fails here
+        super().__post_init__()
+
+
+# ---------------------------------------------------------------------- losses
+def policy_gradient_loss(
+    log_probs: torch.Tensor, advantages: torch.Tensor, mask: torch.Tensor
+) -> torch.Tensor:
+    """L_rl = −Σ_{b,t} A_{b,t} log π(y_{b,t} | ·) / Σ mask (REINFORCE with a baseline,
+    Williams 1992; self-critical when A = r(y^s) − r(ŷ_greedy), Rennie et al. 2017, eq. 7).
+
+    Args:
+        log_probs: [B, T] log π of the sampled tokens; advantages: [B, T] (no gradient);
+        mask: [B, T] bool, the tokens to train.
+    """
+    # where, not a product with the mask: log π is −inf at masked-out padding positions.
+    terms = torch.where(mask, advantages.detach() * log_probs, torch.zeros_like(log_probs))
+    return -terms.sum() / mask.float().sum().clamp(min=1.0)
+
+
+def combined_loss(
+    rl: torch.Tensor | None, ml: torch.Tensor | None, rl_weight: float, ml_weight: float
+) -> torch.Tensor:
+    """w_rl · L_rl + w_ml · L_ml: Paulus et al. (2017, eq. 16) with w_rl = γ, w_ml = 1 − γ
+    (γ = 0 is maximum likelihood, γ = 1 pure RL); Wu et al. (2016, eq. 9) with w_ml = α,
+    w_rl = 1. A term whose weight is 0 may be None."""
+    total = None
+    for value, weight in ((rl, rl_weight), (ml, ml_weight)):
+        if weight == 0:
+            continue
+        if value is None:
+            raise SeqilError("a loss term with a non-zero weight is missing")
+        total = weight * value if total is None else total + weight * value
+    if total is None:
+        raise SeqilError("rl_weight and ml_weight are both 0: nothing to train")
+    return total
+
+
+def advantages_from(
+    returns: torch.Tensor, baseline: torch.Tensor, mask: torch.Tensor, normalize: bool
+) -> torch.Tensor:
+    """A = G − b over the masked tokens, optionally divided by its std; a batch whose
+    advantages are all equal (zero variance) is left unnormalised rather than divided by 0.
+
+    Args: returns [B, T]; baseline [B, 1] or [B, T]; mask [B, T] bool.
+    """
+    adv = (returns - baseline) * mask
+    if normalize:
+        values = adv[mask]
+        if values.numel() > 1:
+            std = values.std()
+            if float(std) > 1e-8:
+                adv = (adv - values.mean()) / std * mask
+    return adv
+
+
+def masked_log_probs(
+    logits: torch.Tensor, tokens: torch.Tensor, allowed: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(log π(tokens) [B, T], log π(·) [B, T, V]) of the policy restricted to ``allowed``
+    ([B, T, V] bool, or None for the unrestricted softmax)."""
+    if allowed is not None:
+        logits = logits.masked_fill(~allowed, float("-inf"))
+    log_probs = torch.log_softmax(logits.float(), dim=-1)
+    picked = log_probs.gather(2, tokens.clamp(min=0)[..., None])[..., 0]
+    return picked, log_probs
+
+
+def kl_to_reference(
+    log_probs: torch.Tensor, ref_log_probs: torch.Tensor, mask: torch.Tensor
+) -> torch.Tensor:
+    """Mean over the masked states of KL(π ‖ π_ref) = Σ_a π(a) (log π(a) − log π_ref(a))."""
+    # Masked-out actions have log π = −inf; zero them first so that neither the value nor
+    # the gradient sees −inf − (−inf).
+    allowed = torch.isfinite(log_probs) & torch.isfinite(ref_log_probs)
+    lp = torch.where(allowed, log_probs, torch.zeros_like(log_probs))
+    ref = torch.where(allowed, ref_log_probs.detach(), torch.zeros_like(log_probs))
+    per_state = (lp.exp() * (lp - ref) * allowed).sum(-1)
+    weights = mask.float()
+    return (per_state * weights).sum() / weights.sum().clamp(min=1.0)
+
+
+# ---------------------------------------------------------------------- the trainer
+class RLCollator(Collator):
+    """The engine's collator plus each row's ``example_index`` (to find its raw columns)."""
+
+    def __call__(self, features: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
+        batch = super().__call__(features)
+        batch["example_index"] = torch.tensor([int(f["example_index"]) for f in features])
+        return batch
+
+
+class RLTrainer(ImitationTrainer):
+    """``ImitationTrainer`` whose loss is the RL objective of the module docstring."""
+
+    def __init__(self, *args: Any, prepared: Prepared, rl_config: RLConfig, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self.prepared = prepared
+        self.rl = rl_config
+        self.rewards = RewardSet(parse_reward_spec(rl_config.reward), oracle=prepared.oracle)
+        self.actions = prepared.action_mask()
+        self.moving_baseline: float | None = None
+        self.generator = torch.Generator().manual_seed(rl_config.seed)
+        # The frozen reference policy exists only when its KL term is used.
+        self.reference_model = None
+        if rl_config.kl_coef > 0:
+            self.reference_model = copy.deepcopy(prepared.model).eval().requires_grad_(False)
+        self._stats: dict[str, list[float]] = defaultdict(list)
+        # The dataset's own columns (source, references, …) reach the reward functions.
+        self._raw_columns = [
+            c
+            for c in prepared.train.column_names
+            if c not in ("input_ids", "labels", "attention_mask")
+        ]
+
+    # ------------------------------------------------------------------ schedule
+    def step_kind(self, step: int) -> str:
+        """``rl`` or ``bc`` for training step ``step`` (cycles of rl_steps then bc_steps)."""
+        cycle = self.rl.rl_steps + self.rl.bc_steps
+        return "rl" if step % cycle < self.rl.rl_steps else "bc"
+
+    def mixer_delta(self, step: int) -> int:
+        """Δ at ``step`` (0 when MIXER is off): RL on the last Δ reference positions."""
+        if self.rl.mixer_delta_start <= 0:
+            return 0
+        stage = step // self.rl.mixer_delta_every
+        return self.rl.mixer_delta_start + self.rl.mixer_delta_increment * stage
+
+    # ------------------------------------------------------------------ loss
+    def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+        inputs = dict(inputs)
+        index = inputs.pop("example_index")
+        if model.training and self.step_kind(self.state.global_step) == "bc":
+            self._stats["bc_step"].append(1.0)
+            return super().compute_loss(model, inputs, return_outputs, num_items_in_batch)
+        if not model.training:  # evaluation loss: plain teacher forcing
+            return super().compute_loss(model, inputs, return_outputs, num_items_in_batch)
+        self._stats["bc_step"].append(0.0)
+        loss, outputs = self._rl_loss(model, inputs, index)
+        return (loss, outputs) if return_outputs else loss
+
+    def _rl_loss(self, model, inputs: dict[str, Any], index: torch.Tensor):
+        prepared, rl = self.prepared, self.rl
+        eos, pad = prepared.eos_id, prepared.pad_id
+        device = inputs["input_ids"].device
+        input_ids, attention = inputs["input_ids"], inputs["attention_mask"]
+        labels = inputs["labels"]
+        refs = [strip_reference(row, eos, pad) for row in labels.tolist()]
+        max_length = prepared.task.max_target_length
+        batch = len(refs)
+
+        # 1. Samples (MIXER: the reference's first m − Δ tokens forced, then sampled).
+        delta = self.mixer_delta(self.state.global_step)
+        forced = forced_lengths = None
+        if delta > 0:
+            keep = torch.tensor([max(len(r) - delta, 0) for r in refs])
+            prefixes = [r[:k] for r, k in zip(refs, keep.tolist(), strict=True)]
+            forced = pad_batch(prefixes, pad, max(1, int(keep.max()))).to(device)
+            forced_lengths = keep.to(device)
+        sample = roll_in(
+            model, input_ids, attention, max_length=max_length, eos_id=eos, pad_id=pad,
+            action_mask=self.actions, sample=True, temperature=rl.sample_temperature,
+            generator=self.generator, forced=forced, forced_lengths=forced_lengths,
+        )  # fmt: skip
+        model.train()
+        tokens = sample.tokens.to(device)  # [B, T], EOS included, pad after
+        content = sample.content_lengths().tolist()
+        outputs_ids = [row[:n] for row, n in zip(tokens.tolist(), content, strict=True)]
+
+        # 2. Rewards (and 3. the baseline).
+        rows = prepared.train.select(index.tolist())
+        columns = {c: rows[c] for c in self._raw_columns}
+        columns["reference_ids"] = refs
+        prompts = list(rows["source"]) if "source" in columns else [""] * batch
+        total, raw = self._score(prompts, outputs_ids, columns)
+        returns = self._returns(prompts, outputs_ids, columns, total, tokens.shape[1], device)
+        rewards = torch.tensor(total, device=device)
+        baseline = self._baseline(model, input_ids, attention, prompts, columns, rewards)
+
+        # 4. The policy's (masked) log-probabilities of its own samples.
+        start = torch.full((batch, 1), self._start_id(model), dtype=torch.long, device=device)
+        decoder_inputs = torch.cat([start, tokens[:, :-1]], dim=1)
+        outputs = model(
+            input_ids=input_ids, attention_mask=attention, decoder_input_ids=decoder_inputs
+        )
+        allowed = self._allowed(input_ids, tokens)
+        picked, log_probs = masked_log_probs(outputs.logits, tokens, allowed)
+        positions = torch.arange(tokens.shape[1], device=device)[None, :]
+        live = positions < sample.lengths.to(device)[:, None]
+        rl_positions = live
+        ml = None
+        if delta > 0:
+            assert forced_lengths is not None
+            rl_positions = live & (positions >= forced_lengths[:, None])
+            # MIXER's ML part: cross-entropy on the forced reference positions.
+            ml_positions = live & ~rl_positions
+            ml = -torch.where(ml_positions, picked, torch.zeros_like(picked)).sum() / (
+                ml_positions.sum().clamp(min=1)
+            )
+        advantages = advantages_from(returns, baseline, rl_positions, rl.normalize_advantages)
+        rl_loss = policy_gradient_loss(picked, advantages, rl_positions)
+        if rl.ml_weight > 0 and delta == 0:
+            ml = self._teacher_forcing_loss(model, input_ids, attention, labels)
+        loss = combined_loss(rl_loss, ml, rl.rl_weight, rl.ml_weight)
+        if self.reference_model is not None:
+            ref_logits = self.reference_model(
+                input_ids=input_ids, attention_mask=attention, decoder_input_ids=decoder_inputs
+            ).logits
+            _, ref_log_probs = masked_log_probs(ref_logits, tokens, allowed)
+            kl = kl_to_reference(log_probs, ref_log_probs, rl_positions)
+            loss = loss + rl.kl_coef * kl
+            self._stats["kl"].append(float(kl))
+
+        stats = self._stats
+        stats["reward"].append(float(rewards.mean()))
+        stats["reward_std"].append(float(rewards.std()) if batch > 1 else 0.0)
+        for name, values in raw.items():
+            present = [v for v in values if v is not None]
+            if present:
+                stats[f"reward/{name}"].append(sum(present) / len(present))
+        stats["baseline"].append(float(baseline.mean()))
+        stats["advantage"].append(
+            float(advantages[rl_positions].mean()) if rl_positions.any() else 0.0
+        )
+        stats["sample_length"].append(sum(content) / batch)
+        if delta > 0:
+            stats["mixer_delta"].append(float(delta))
+        return loss, outputs
+
+    def _start_id(self, model) -> int:
+        start = model.config.decoder_start_token_id
+        return self.prepared.pad_id if start is None else int(start)
+
+    def _score(self, prompts, outputs_ids, columns):
+        task, tokenizer = self.prepared.task, self.prepared.tokenizer
+        texts = [task.decode(ids, tokenizer) for ids in outputs_ids]
+        return self.rewards(prompts, texts, outputs_ids, columns)
+
+    def _returns(self, prompts, outputs_ids, columns, total, width: int, device) -> torch.Tensor:
+        """[B, T] return-to-go of each sampled token (EOS included)."""
+        returns = torch.tensor(total, device=device)[:, None].expand(-1, width).clone()
+        if self.rl.shaping == "terminal":
+            return returns
+        # Potential-based shaping: G_t = M(y) − M(y_<t); the prefix scores come from one
+        # call of the reward set over every prefix of every sample.
+        flat_prompts, flat_ids, flat_columns = [], [], defaultdict(list)
+        for i, ids in enumerate(outputs_ids):
+            for t in range(len(ids) + 1):
+                flat_prompts.append(prompts[i])
+                flat_ids.append(ids[:t])
+                for key, values in columns.items():
+                    flat_columns[key].append(values[i])
+        potentials, _ = self._score(flat_prompts, flat_ids, dict(flat_columns))
+        cursor = 0
+        for i, ids in enumerate(outputs_ids):
+            for t in range(len(ids) + 1):
+                if t < width:
+                    returns[i, t] = total[i] - potentials[cursor + t]
+            cursor += len(ids) + 1
+        return returns
+
+    def _baseline(self, model, input_ids, attention, prompts, columns, rewards) -> torch.Tensor:
+        """[B, 1] the baseline of each row (no gradient)."""
+        kind = self.rl.baseline
+        batch = rewards.shape[0]
+        if kind == "none":
+            return torch.zeros(batch, 1, device=rewards.device)
+        if kind == "batch_mean":
+            return rewards.mean().expand(batch)[:, None]
+        if kind == "moving_average":
+            current = self.moving_baseline
+            value = float(rewards.mean()) if current is None else current
+            m = self.rl.baseline_momentum
+            self.moving_baseline = (
+                float(rewards.mean())
+                if current is None
+                else (m * current + (1 - m) * float(rewards.mean()))
+            )
+            return torch.full((batch, 1), value, device=rewards.device)
+        # Self-critical: the reward of the greedy decode of the same input.
+        prepared = self.prepared
+        greedy = roll_in(
+            model, input_ids, attention, max_length=prepared.task.max_target_length,
+            eos_id=prepared.eos_id, pad_id=prepared.pad_id, action_mask=self.actions,
+        )  # fmt: skip
+        model.train()
+        content = greedy.content_lengths().tolist()
+        ids = [row[:n] for row, n in zip(greedy.tokens.tolist(), content, strict=True)]
+        greedy_total, _ = self._score(prompts, ids, columns)
+        self._stats["greedy_reward"].append(sum(greedy_total) / batch)
+        return torch.tensor(greedy_total, device=rewards.device)[:, None]
+
+    def _allowed(self, input_ids: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor | None:
+        """[B, T, V] the task mask at every state of the samples (None: nothing masked)."""
+        vocab = self.prepared.model.config.vocab_size
+        steps = tokens.shape[1]
+        source, prefix = input_ids.cpu(), tokens.cpu()
+        rows = []
+        candidates = None
+        if isinstance(self.actions, CandidateActions):
+            candidates = self.actions.candidates(source)
+        for t in range(steps):
+            if candidates is not None:
+                ok = self.actions.candidate_mask(source, prefix[:, :t], candidates)
+                full = torch.zeros(source.shape[0], vocab, dtype=torch.bool)
+                full.scatter_(1, candidates, ok)  # duplicates are pad, never allowed
+                rows.append(full)
+            else:
+                rows.append(self.actions(source, prefix[:, :t])[:, :vocab])
+        allowed = torch.stack(rows, dim=1).to(input_ids.device)
+        # A state past the sample's end allows only what the mask says (EOS): harmless, as
+        # those positions carry no loss; every allowed row keeps at least one action.
+        return allowed
+
+    def _teacher_forcing_loss(self, model, input_ids, attention, labels) -> torch.Tensor:
+        out = model(input_ids=input_ids, attention_mask=attention, labels=labels)
+        return out.loss
+
+    # ------------------------------------------------------------------ logging
+    def log(self, logs: dict[str, float], *args: Any, **kwargs: Any) -> None:
+        if self._stats and "loss" in logs:
+            for key, values in self._stats.items():
+                if values:
+                    logs[key] = sum(values) / len(values)
+            self._stats.clear()
+        super().log(logs, *args, **kwargs)
+
+
+def train_rl(config: RLConfig) -> dict[str, Any]:
+    """Train an RL learner with ``config``; return the dev metrics (and the last reward)."""
+    check_not_clobbering(config)
+    prepared = prepare(config)
+    dataset = prepared.train.select_columns(["input_ids", "labels"])
+    dataset = dataset.add_column("example_index", list(range(len(dataset))))
+    trainer = RLTrainer(
+        model=prepared.model,
+        args=prepared.config,
+        train_dataset=dataset,
+        data_collator=RLCollator(prepared.pad_id),
+        processing_class=prepared.tokenizer,
+        eos_id=prepared.eos_id,
+        prepared=prepared,
+        rl_config=config,
+    )
+    result = trainer.train()
+    rewards = [h["reward"] for h in trainer.state.log_history if "reward" in h]
+    extra = {"final_reward": float(rewards[-1])} if rewards else {}
+    return finish_run(prepared, result.global_step, extra)
+
+
+__all__ = [
+    "BASELINES",
+    "IGNORE_INDEX",
+    "RLConfig",
+    "RLTrainer",
+    "advantages_from",
+    "combined_loss",
+    "kl_to_reference",
+    "masked_log_probs",
+    "policy_gradient_loss",
+    "train_rl",
+]

@@ -1,0 +1,291 @@
+"""The RL learners: losses by hand, rewards, numerical safety, and tiny real runs."""
+
+from __future__ import annotations
+
+import math
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+from seqil.algorithms import get_algorithm
+from seqil.algorithms.config import parse_config
+from seqil.algorithms.rewards import RewardSet, metric_reward, parse_reward_spec
+from seqil.algorithms.rl import (
+    advantages_from,
+    combined_loss,
+    kl_to_reference,
+    masked_log_probs,
+    policy_gradient_loss,
+)
+from seqil.errors import SeqilError, UnknownNameError
+
+
+# ---------------------------------------------------------------------- losses by hand
+def test_policy_gradient_loss_by_hand() -> None:
+    log_probs = torch.tensor([[-1.0, -2.0], [-0.5, -math.inf]], requires_grad=True)
+    advantages = torch.tensor([[2.0, 2.0], [-1.0, -1.0]])
+    mask = torch.tensor([[True, True], [True, False]])  # the −inf is padding
+    loss = policy_gradient_loss(log_probs, advantages, mask)
+    # −(2·(−1) + 2·(−2) + (−1)·(−0.5)) / 3
+    assert float(loss.detach()) == pytest.approx(5.5 / 3)
+    loss.backward()
+    # Descending the loss raises log π of positive-advantage tokens, lowers the negative one.
+    assert torch.allclose(log_probs.grad, torch.tensor([[-2 / 3, -2 / 3], [1 / 3, 0.0]]))
+
+
+def test_advantages_baseline_and_zero_variance() -> None:
+    returns = torch.tensor([[3.0, 3.0], [1.0, 1.0]])
+    mask = torch.ones(2, 2, dtype=torch.bool)
+    adv = advantages_from(returns, torch.tensor([[2.0], [2.0]]), mask, normalize=False)
+    assert adv.tolist() == [[1.0, 1.0], [-1.0, -1.0]]
+    normalized = advantages_from(returns, torch.tensor([[2.0], [2.0]]), mask, normalize=True)
+    assert normalized[mask].mean() == pytest.approx(0.0, abs=1e-6)
+    assert normalized[mask].std() == pytest.approx(1.0)
+    # All rewards equal: advantages are 0, normalisation does not divide by 0.
+    flat = advantages_from(torch.ones(2, 2), torch.ones(2, 1), mask, normalize=True)
+    assert torch.equal(flat, torch.zeros(2, 2))
+    loss = policy_gradient_loss(torch.randn(2, 2), flat, mask)
+    assert float(loss) == 0.0 and math.isfinite(float(loss))
+
+
+def test_combined_loss_limits() -> None:
+    rl, ml = torch.tensor(4.0), torch.tensor(10.0)
+    assert float(combined_loss(rl, ml, rl_weight=0.0, ml_weight=1.0)) == 10.0  # γ = 0: ML
+    assert float(combined_loss(rl, ml, rl_weight=1.0, ml_weight=0.0)) == 4.0  # γ = 1: RL
+    assert float(combined_loss(rl, None, rl_weight=1.0, ml_weight=0.0)) == 4.0
+    gamma = 0.9984
+    assert float(combined_loss(rl, ml, gamma, 1 - gamma)) == pytest.approx(
+        gamma * 4 + (1 - gamma) * 10
+    )
+    assert float(combined_loss(rl, ml, 1.0, 0.017)) == pytest.approx(4 + 0.017 * 10)  # GNMT
+    with pytest.raises(SeqilError, match="missing"):
+        combined_loss(rl, None, 1.0, 0.5)
+    with pytest.raises(SeqilError, match="both 0"):
+        combined_loss(rl, ml, 0.0, 0.0)
+
+
+def test_masked_log_probs_and_kl_by_hand() -> None:
+    logits = torch.tensor([[[0.0, math.log(3.0), 5.0]]], requires_grad=True)
+    allowed = torch.tensor([[[True, True, False]]])
+    picked, log_probs = masked_log_probs(logits, torch.tensor([[1]]), allowed)
+    assert float(picked) == pytest.approx(math.log(3 / 4))  # renormalised over 2 actions
+    ref = torch.log(torch.tensor([[[0.5, 0.5, 0.0]]]))
+    kl = kl_to_reference(log_probs, ref, torch.ones(1, 1, dtype=torch.bool))
+    expected = 0.25 * math.log(0.25 / 0.5) + 0.75 * math.log(0.75 / 0.5)
+    assert float(kl) == pytest.approx(expected)
+    kl.backward()
+    assert torch.isfinite(logits.grad).all()  # masked −inf entries give no NaN
+    same = kl_to_reference(log_probs, log_probs.detach(), torch.ones(1, 1, dtype=torch.bool))
+    assert float(same) == pytest.approx(0.0, abs=1e-7)
+
+
+# ---------------------------------------------------------------------- rewards
+def test_reward_spec_and_combination() -> None:
+    assert parse_reward_spec("rougeL") == [("rougeL", 1.0)]
+    assert parse_reward_spec("rougeL:0.7, gleu:0.3") == [("rougeL", 0.7), ("gleu", 0.3)]
+    assert parse_reward_spec("pkg.mod:fn") == [("pkg.mod:fn", 1.0)]
+    assert parse_reward_spec("pkg.mod:fn:2") == [("pkg.mod:fn", 2.0)]
+    with pytest.raises(UnknownNameError):
+        RewardSet([("rouge9", 1.0)])
+
+    def half(prompts, completions, completion_ids, **columns):
+        return [0.5 if c else None for c in completions]  # None: does not apply
+
+    rewards = RewardSet([("rouge1", 2.0), (half, 1.0)])
+    total, raw = rewards(
+        ["s1", "s2"], ["a b c", ""], [[1, 2, 3], []], {"references": [["a b d"], ["x"]]}
+    )
+    rouge = metric_reward("rouge1")([], ["a b c", ""], [], references=[["a b d"], ["x"]])
+    assert total == pytest.approx([2 * rouge[0] + 0.5, 2 * rouge[1]])
+    assert raw["half"] == [0.5, None]
+    bleu = metric_reward("bleu")([], ["a b c d"], [], references=[["a b c d"]])
+    assert bleu == [pytest.approx(1.0)]  # sacrebleu's 100 scaled to 1
+
+
+def test_bad_rewards_are_clear_errors() -> None:
+    def nan(prompts, completions, completion_ids, **columns):
+        return [0.0, float("nan")]
+
+    with pytest.raises(SeqilError, match=r"reward 'nan' is nan on example 1.*src2"):
+        RewardSet([(nan, 1.0)])(["src1", "src2"], ["a", "b"], [[1], [2]], {})
+
+    def short(prompts, completions, completion_ids, **columns):
+        return [1.0]
+
+    with pytest.raises(SeqilError, match="returned 1 values for 2"):
+        RewardSet([(short, 1.0)])(["a", "b"], ["a", "b"], [[1], [2]], {})
+
+    def never(prompts, completions, completion_ids, **columns):
+        return [None, None]
+
+    with pytest.raises(SeqilError, match="no reward applies to example 0"):
+        RewardSet([(never, 1.0)])(["a", "b"], ["a", "b"], [[1], [2]], {})
+
+
+@pytest.fixture
+def reward_module(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> str:
+    """A user module of TRL-style reward functions, importable as ``seqil_test_rewards``."""
+    (tmp_path / "seqil_test_rewards.py").write_text(
+        textwrap.dedent(
+            """
+            TARGET = "B-person"
+
+            def prefers_one_tag(prompts, completions, completion_ids, **columns):
+                out = []
+                for text in completions:
+                    tags = text.split()
+                    out.append(sum(t == TARGET for t in tags) / max(len(tags), 1))
+                return out
+
+            def sometimes_nan(prompts, completions, completion_ids, **columns):
+                return [float("nan")] * len(completions)
+            """
+        )
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    sys.modules.pop("seqil_test_rewards", None)
+    return "seqil_test_rewards"
+
+
+# ---------------------------------------------------------------------- configs
+def _config(algo: str, out: Path, *extra: str, task: str = "ner"):
+    config_class, _ = get_algorithm(algo)
+    args = [
+        "--task", task, "--output-dir", str(out), "--max-train-examples", "128",
+        "--max-eval-examples", "32", "--per-device-train-batch-size", "32",
+        "--logging-steps", "5", "--disable-tqdm", "true", "--seed", "0", *extra,
+    ]  # fmt: skip
+    return parse_config(config_class, args, algo=algo)
+
+
+def test_learner_configs() -> None:
+    mixed = _config("mixed", Path("unused"), "--gamma", "0.9")
+    assert (mixed.rl_weight, mixed.ml_weight) == (0.9, pytest.approx(0.1))
+    assert mixed.baseline == "greedy"
+    gnmt = _config("gnmt_mixed", Path("unused"))
+    assert (gnmt.rl_weight, gnmt.ml_weight, gnmt.reward) == (1.0, 0.017, "gleu")
+    assert _config("scst", Path("unused")).baseline == "greedy"
+    assert _config("reinforce", Path("unused")).baseline == "moving_average"
+    with pytest.raises(SeqilError, match="gamma"):
+        _config("mixed", Path("unused"), "--gamma", "1.5")
+    with pytest.raises(SeqilError, match="mixer_delta_start"):
+        _config("mixer", Path("unused"), "--mixer-delta-start", "0")
+    with pytest.raises(SeqilError, match="bc_steps"):
+        _config("bc_rl", Path("unused"), "--bc-steps", "0")
+    with pytest.raises(SeqilError, match="baseline"):
+        _config("reinforce", Path("unused"), "--baseline", "oracle")
+
+
+def test_schedules_of_bc_rl_and_mixer(tmp_path: Path) -> None:
+    from seqil.algorithms.engine import prepare
+    from seqil.algorithms.rl import RLCollator, RLTrainer
+
+    config = _config("bc_rl", tmp_path / "x", "--rl-steps", "2", "--bc-steps", "1")
+    prepared = prepare(config)
+    trainer = RLTrainer(
+        model=prepared.model, args=config, train_dataset=prepared.train,
+        data_collator=RLCollator(prepared.pad_id), prepared=prepared, rl_config=config,
+    )  # fmt: skip
+    assert [trainer.step_kind(s) for s in range(6)] == ["rl", "rl", "bc", "rl", "rl", "bc"]
+    assert trainer.reference_model is None  # kl_coef = 0: no copy of the policy
+    assert trainer.mixer_delta(500) == 0
+    mixer = _config("mixer", tmp_path / "m", "--mixer-delta-every", "10")
+    trainer.rl = mixer
+    assert [trainer.mixer_delta(s) for s in (0, 9, 10, 25)] == [2, 2, 4, 6]
+    with_kl = _config("scst", tmp_path / "k", "--kl-coef", "0.1")
+    kl_trainer = RLTrainer(
+        model=prepared.model, args=with_kl, train_dataset=prepared.train,
+        data_collator=RLCollator(prepared.pad_id), prepared=prepared, rl_config=with_kl,
+    )  # fmt: skip
+    frozen = kl_trainer.reference_model
+    assert frozen is not None and frozen is not prepared.model
+    assert not any(p.requires_grad for p in frozen.parameters())
+
+
+def test_potential_shaping_returns(tmp_path: Path, reward_module: str) -> None:
+    from seqil.algorithms.engine import prepare
+    from seqil.algorithms.rl import RLCollator, RLTrainer
+
+    config = _config(
+        "reinforce", tmp_path / "x", "--reward", f"{reward_module}:prefers_one_tag",
+        "--shaping", "potential",
+    )  # fmt: skip
+    prepared = prepare(config)
+    trainer = RLTrainer(
+        model=prepared.model, args=config, train_dataset=prepared.train,
+        data_collator=RLCollator(prepared.pad_id), prepared=prepared, rl_config=config,
+    )  # fmt: skip
+    tok = prepared.tokenizer
+    person, other = tok.convert_tokens_to_ids(["B-person", "O"])
+    outputs = [[person, other, person, other]]
+    columns = {"references": [["O O O O"]], "reference_ids": [[other] * 4]}
+    total, _ = trainer._score(["src"], outputs, columns)
+    assert total == [0.5]
+    returns = trainer._returns(["src"], outputs, columns, total, 5, "cpu")
+    # M of the prefixes of length 0..4: 0, 1, 1/2, 2/3, 1/2; G_t = M(y) − M(y_<t).
+    assert returns[0].tolist() == pytest.approx([0.5, -0.5, 0.0, 0.5 - 2 / 3, 0.0])
+
+
+# ---------------------------------------------------------------------- tiny real runs
+def test_a_reward_for_one_tag_makes_the_policy_emit_it(tmp_path: Path, reward_module) -> None:
+    _, train = get_algorithm("reinforce")
+    config = _config(
+        "reinforce", tmp_path / "run", "--reward", f"{reward_module}:prefers_one_tag",
+        "--max-steps", "40", "--learning-rate", "0.01",
+    )  # fmt: skip
+    train(config)
+    predictions = (tmp_path / "run" / "predictions.jsonl").read_text().splitlines()
+    import json
+
+    tags = [t for line in predictions for t in json.loads(line)["prediction"].split()]
+    share = sum(t == "B-person" for t in tags) / len(tags)
+    assert share > 0.9, share  # 1 / 13 for an untrained policy
+
+
+def test_scst_raises_the_reward(tmp_path: Path) -> None:
+    from seqil.algorithms.engine import decode_and_score, prepare
+
+    extra = ["--max-steps", "60", "--learning-rate", "0.005", "--reward", "neg_oracle_loss"]
+    config = _config("scst", tmp_path / "run", *extra, task="descramble")
+    torch.manual_seed(config.seed)
+    before = decode_and_score(prepare(config))
+    _, train = get_algorithm("scst")
+    after = train(config)
+    assert after["oracle_loss"] < before["oracle_loss"], (before, after)
+
+
+def test_a_nan_reward_stops_the_run(tmp_path: Path, reward_module, capsys) -> None:
+    from seqil.cli.main import main
+
+    code = main(
+        ["train", "--algo", "scst", "--task", "ner", "--output-dir", str(tmp_path / "run"),
+         "--max-train-examples", "32", "--max-steps", "2", "--disable-tqdm", "true",
+         "--reward", f"{reward_module}:sometimes_nan"]
+    )  # fmt: skip
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "sometimes_nan" in err and "example 0" in err and "nan" in err
+    assert not (tmp_path / "run" / "metrics.json").exists()
+
+
+@pytest.mark.parametrize("algo", ["reinforce", "scst", "mixed", "gnmt_mixed", "mixer", "bc_rl"])
+def test_every_rl_learner_runs_and_logs_its_statistics(algo: str, tmp_path: Path) -> None:
+    import json
+
+    from seqil.cli.main import main
+
+    out = tmp_path / algo
+    code = main(
+        ["train", "--algo", algo, "--task", "descramble", "--output-dir", str(out),
+         "--max-train-examples", "32", "--max-eval-examples", "8", "--max-steps", "2",
+         "--logging-steps", "2", "--disable-tqdm", "true", "--reward", "neg_oracle_loss",
+         "--kl-coef", "0.05"]
+    )  # fmt: skip
+    assert code == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert math.isfinite(metrics["final_reward"]) and metrics["train_steps"] == 2
+    saved = json.loads((out / "config.seqil.json").read_text())
+    assert saved["algo"] == algo and saved["kl_coef"] == 0.05
