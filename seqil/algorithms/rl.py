@@ -277,11 +277,25 @@ class RLTrainer(ImitationTrainer):
             prefixes = [r[:k] for r, k in zip(refs, keep.tolist(), strict=True)]
             forced = pad_batch(prefixes, pad, max(1, int(keep.max()))).to(device)
             forced_lengths = keep.to(device)
-        sample = roll_in(
-            model, input_ids, attention, max_length=max_length, eos_id=eos, pad_id=pad,
-            action_mask=self.actions, sample=True, temperature=rl.sample_temperature,
-            generator=self.generator, forced=forced, forced_lengths=forced_lengths,
-        )  # fmt: skip
+        greedy_ids = None
+        if rl.baseline == "greedy" and forced is None:
+            # Self-critical: samples and greedy baselines in one decode of 2B rows.
+            both = roll_in(
+                model, input_ids.repeat(2, 1), attention.repeat(2, 1), max_length=max_length,
+                eos_id=eos, pad_id=pad, action_mask=self.actions,
+                sample=torch.arange(2 * batch) < batch, temperature=rl.sample_temperature,
+                generator=self.generator,
+            )  # fmt: skip
+            sample = _rows(both, slice(0, batch))
+            greedy = _rows(both, slice(batch, 2 * batch))
+            content = greedy.content_lengths().tolist()
+            greedy_ids = [r[:n] for r, n in zip(greedy.tokens.tolist(), content, strict=True)]
+        else:
+            sample = roll_in(
+                model, input_ids, attention, max_length=max_length, eos_id=eos, pad_id=pad,
+                action_mask=self.actions, sample=True, temperature=rl.sample_temperature,
+                generator=self.generator, forced=forced, forced_lengths=forced_lengths,
+            )  # fmt: skip
         model.train()
         tokens = sample.tokens.to(device)  # [B, T], EOS included, pad after
         content = sample.content_lengths().tolist()
@@ -295,7 +309,9 @@ class RLTrainer(ImitationTrainer):
         total, raw = self._score(prompts, outputs_ids, columns)
         returns = self._returns(prompts, outputs_ids, columns, total, tokens.shape[1], device)
         rewards = torch.tensor(total, device=device)
-        baseline = self._baseline(model, input_ids, attention, prompts, columns, rewards)
+        baseline = self._baseline(
+            model, input_ids, attention, prompts, columns, rewards, greedy_ids
+        )
 
         # 4. The policy's (masked) log-probabilities of its own samples.
         start = torch.full((batch, 1), self._start_id(model), dtype=torch.long, device=device)
@@ -379,8 +395,11 @@ class RLTrainer(ImitationTrainer):
             cursor += len(ids) + 1
         return returns
 
-    def _baseline(self, model, input_ids, attention, prompts, columns, rewards) -> torch.Tensor:
-        """[B, 1] the baseline of each row (no gradient)."""
+    def _baseline(
+        self, model, input_ids, attention, prompts, columns, rewards, greedy_ids=None
+    ) -> torch.Tensor:
+        """[B, 1] the baseline of each row (no gradient); ``greedy_ids``: the greedy decodes
+        when the caller already made them."""
         kind = self.rl.baseline
         batch = rewards.shape[0]
         if kind == "none":
@@ -398,14 +417,16 @@ class RLTrainer(ImitationTrainer):
             )
             return torch.full((batch, 1), value, device=rewards.device)
         # Self-critical: the reward of the greedy decode of the same input.
-        prepared = self.prepared
-        greedy = roll_in(
-            model, input_ids, attention, max_length=prepared.task.max_target_length,
-            eos_id=prepared.eos_id, pad_id=prepared.pad_id, action_mask=self.actions,
-        )  # fmt: skip
-        model.train()
-        content = greedy.content_lengths().tolist()
-        ids = [row[:n] for row, n in zip(greedy.tokens.tolist(), content, strict=True)]
+        ids = greedy_ids
+        if ids is None:
+            prepared = self.prepared
+            greedy = roll_in(
+                model, input_ids, attention, max_length=prepared.task.max_target_length,
+                eos_id=prepared.eos_id, pad_id=prepared.pad_id, action_mask=self.actions,
+            )  # fmt: skip
+            model.train()
+            content = greedy.content_lengths().tolist()
+            ids = [row[:n] for row, n in zip(greedy.tokens.tolist(), content, strict=True)]
         greedy_total, _ = self._score(prompts, ids, columns)
         self._stats["greedy_reward"].append(sum(greedy_total) / batch)
         return torch.tensor(greedy_total, device=rewards.device)[:, None]
@@ -444,6 +465,20 @@ class RLTrainer(ImitationTrainer):
                     logs[key] = sum(values) / len(values)
             self._stats.clear()
         super().log(logs, *args, **kwargs)
+
+
+def _rows(rollin: Any, rows: slice) -> Any:
+    """The roll-in of some rows, trimmed to their own longest output."""
+    from seqil.algorithms.rollin import Rollin
+
+    lengths = rollin.lengths[rows]
+    width = max(1, int(lengths.max())) if lengths.numel() else 1
+    return Rollin(
+        tokens=rollin.tokens[rows, :width],
+        lengths=lengths,
+        from_expert=rollin.from_expert[rows, :width],
+        finished=rollin.finished[rows],
+    )
 
 
 def train_rl(config: RLConfig) -> dict[str, Any]:

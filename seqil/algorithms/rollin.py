@@ -132,6 +132,20 @@ def _cache_kwarg(model: torch.nn.Module) -> str:
     return "cache" if "cache" in params else "past_key_values"
 
 
+def sample_categorical(probs: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """[B] one draw per row of ``probs`` [B, V] by inverting the CDF.
+
+    Same distribution as ``torch.multinomial(probs, 1)``, several times cheaper on CPU
+    (a cumsum and a binary search instead of multinomial's per-row setup, which dominated
+    sampled roll-ins). u ∈ (0, Σp], so the first index whose CDF reaches u always has p > 0.
+    """
+    cdf = probs.cumsum(dim=-1)
+    total = cdf[:, -1:]
+    u = (1.0 - torch.rand(total.shape, generator=generator, device=probs.device)) * total
+    index = torch.searchsorted(cdf, u).squeeze(1)
+    return index.clamp(max=probs.shape[-1] - 1)
+
+
 @torch.no_grad()
 def roll_in(
     model: torch.nn.Module,
@@ -145,7 +159,7 @@ def roll_in(
     expert: Expert | None = None,
     beta: float = 0.0,
     mixing: str = "state",
-    sample: bool = False,
+    sample: bool | torch.Tensor = False,
     temperature: float = 1.0,
     generator: torch.Generator | None = None,
     forced: torch.Tensor | None = None,
@@ -160,7 +174,9 @@ def roll_in(
         action_mask: the task's allowed actions given (source, prefix) -> [B, V] bool.
         expert: π*; required when ``beta > 0``.
         beta: the expert's share, per token (``mixing="state"``) or per sequence ("roll").
-        sample: sample π̂'s action from softmax(logits / temperature) instead of argmax.
+        sample: sample π̂'s action from softmax(logits / temperature) instead of argmax;
+            a [B] bool tensor samples the rows marked True and decodes the others greedily
+            (one decode for a self-critical batch of samples and greedy baselines).
         generator: the random source for mixing and sampling (reproducible roll-ins).
         forced, forced_lengths: [B, P] and [B]: row b's first ``forced_lengths[b]`` actions
             are ``forced[b]`` (roll-outs that continue a given prefix, as LOLS needs).
@@ -254,9 +270,11 @@ def roll_in(
             logits = logits.masked_fill(~allowed_candidates, float("-inf"))
         elif allowed is not None:
             logits = logits.masked_fill(~allowed[:, : logits.shape[-1]], float("-inf"))
-        if sample:
-            probs = torch.softmax(logits / temperature, dim=-1)
-            learner = torch.multinomial(probs, 1, generator=generator).squeeze(1)
+        if isinstance(sample, torch.Tensor):
+            drawn = sample_categorical(torch.softmax(logits / temperature, dim=-1), generator)
+            learner = torch.where(sample.to(device), drawn, logits.argmax(dim=-1))
+        elif sample:
+            learner = sample_categorical(torch.softmax(logits / temperature, dim=-1), generator)
         else:
             learner = logits.argmax(dim=-1)
         if candidates is not None:

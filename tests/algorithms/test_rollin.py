@@ -164,3 +164,35 @@ def test_task_candidates_give_the_same_roll_in(task_name) -> None:
         for t in range(int(sampled.lengths[row])):
             allowed = actions(source[row : row + 1], sampled.tokens[row : row + 1, :t])[0]
             assert allowed[sampled.tokens[row, t]], (row, t)
+
+
+def test_per_row_sampling(model, batch) -> None:
+    """sample=[B] bool: greedy rows equal the greedy roll-in, sampled rows differ from it."""
+    source, mask, _, _ = batch
+    both_source, both_mask = source.repeat(2, 1), mask.repeat(2, 1)
+    rows = torch.arange(2 * source.shape[0]) < source.shape[0]
+    mixed = roll_in(
+        model, both_source, both_mask, max_length=9, eos_id=EOS, pad_id=PAD, sample=rows,
+        generator=torch.Generator().manual_seed(0), temperature=5.0,
+    )  # fmt: skip
+    greedy = roll_in(model, source, mask, max_length=9, eos_id=EOS, pad_id=PAD)
+    n = source.shape[0]
+    for row in range(n):
+        length = int(greedy.lengths[row])
+        assert mixed.tokens[n + row, :length].tolist() == greedy.tokens[row, :length].tolist()
+    assert any(
+        mixed.tokens[row, : int(greedy.lengths[row])].tolist()
+        != greedy.tokens[row, : int(greedy.lengths[row])].tolist()
+        for row in range(n)
+    )
+
+
+def test_sample_categorical_matches_the_distribution() -> None:
+    from seqil.algorithms.rollin import sample_categorical
+
+    probs = torch.tensor([[0.0, 0.5, 0.0, 0.3, 0.2], [1.0, 0.0, 0.0, 0.0, 0.0]])
+    g = torch.Generator().manual_seed(0)
+    draws = torch.stack([sample_categorical(probs, g) for _ in range(20000)])
+    freq = torch.bincount(draws[:, 0], minlength=5).float() / 20000
+    assert torch.allclose(freq, probs[0], atol=0.015)  # zero-probability ids never drawn
+    assert (draws[:, 1] == 0).all()
