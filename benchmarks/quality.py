@@ -12,13 +12,20 @@ example), and the difference of their corpus values is averaged over seeds.
         --data ../shared/data/sentence_polarity,../shared/data/opennmt_en \\
         --task-options '{"dev_size": 1000, "test_size": 2000}' --seeds 0,1,2 --jobs 2
 
-``--report-only`` re-reads finished runs without training.
+``--report-only`` re-reads finished runs without training. ``--init bc --init-args "…"``
+first trains one run per seed (``init-bc-seed<s>``) and starts every learner from it — RL
+from a maximum-likelihood model, at equal extra steps::
+
+    python benchmarks/quality.py --task summarize --data ../shared/data/scitldr_a \
+        --init bc --init-args "--num-train-epochs 12 --learning-rate 0.002" \
+        --algos bc,mixed,scst,bc_rl --max-steps 200 --seeds 0,1,2
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import statistics
 import subprocess
 import sys
@@ -43,8 +50,10 @@ SHOWN = {
 ERRORS = ("tf_error", "fr_error", "error_gap")
 
 
-def run_one(args: argparse.Namespace, algo: str, seed: int, extra: Sequence[str]) -> Path:
-    out = Path(args.out) / f"{algo}-seed{seed}"
+def run_one(
+    args: argparse.Namespace, algo: str, seed: int, extra: Sequence[str], name: str | None = None
+) -> Path:
+    out = Path(args.out) / (name or f"{algo}-seed{seed}")
     if (out / "metrics.json").exists():
         return out
     config = Path(args.configs or f"tasks/{args.task}/configs") / f"{algo}.yaml"
@@ -54,6 +63,9 @@ def run_one(args: argparse.Namespace, algo: str, seed: int, extra: Sequence[str]
         "--seed", str(seed), "--eval-split", "test", "--max-eval-examples", str(args.test_size),
         "--disable-tqdm", "true", "--resume", *extra,
     ]  # fmt: skip
+    if args.init and name is None:
+        # Stage 2: every learner starts from this seed's stage-1 run.
+        cmd += ["--model", str(Path(args.out) / f"init-{args.init}-seed{seed}")]
     if args.data:
         cmd += ["--data", args.data]
     if args.task_options:
@@ -185,6 +197,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=1, help="runs in parallel")
     parser.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples")
     parser.add_argument("--report-only", action="store_true")
+    parser.add_argument(
+        "--init",
+        default=None,
+        help="train this learner first (run init-<algo>-seed<s>) and start every --algos "
+        "run from it (RL from an MLE model); the unknown options go to the second stage",
+    )
+    parser.add_argument("--init-args", default="", help="options of the first stage, one string")
     args, extra = parser.parse_known_args(argv)
     args.out = args.out or f"runs/quality-{args.task}"
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -192,6 +211,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.report_only:
         jobs = [(a, s) for s in seeds for a in algos]
         print(f"training {len(jobs)} runs into {args.out} ({args.jobs} at a time)", flush=True)
+        if args.init:
+            init_extra = shlex.split(args.init_args)
+            with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+                list(
+                    pool.map(
+                        lambda s: run_one(
+                            args, args.init, s, init_extra, name=f"init-{args.init}-seed{s}"
+                        ),
+                        seeds,
+                    )
+                )
         with ThreadPoolExecutor(max_workers=args.jobs) as pool:
             list(pool.map(lambda job: run_one(args, job[0], job[1], extra), jobs))
     text = report(args, seeds, algos)

@@ -1,0 +1,8 @@
+# GNMT's mixed objective (Wu et al. 2016): alpha = the ML weight, on word descrambling.
+task: descramble
+num_train_epochs: 10
+learning_rate: 0.0005
+per_device_train_batch_size: 32
+bag_constrained: true
+reward: neg_oracle_loss
+alpha: 0.017

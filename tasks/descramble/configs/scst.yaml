@@ -1,0 +1,7 @@
+# Self-critical sequence training (start it from an MLE run: --model RUN), on word descrambling.
+task: descramble
+num_train_epochs: 10
+learning_rate: 0.0005
+per_device_train_batch_size: 32
+bag_constrained: true
+reward: neg_oracle_loss

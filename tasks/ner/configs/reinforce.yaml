@@ -1,0 +1,6 @@
+# REINFORCE with a moving-average baseline, on named-entity tagging.
+task: ner
+num_train_epochs: 10
+learning_rate: 0.0005
+per_device_train_batch_size: 32
+reward: span_f1
