@@ -71,15 +71,15 @@ def test_masked_log_probs_and_kl_by_hand() -> None:
     logits = torch.tensor([[[0.0, math.log(3.0), 5.0]]], requires_grad=True)
     allowed = torch.tensor([[[True, True, False]]])
     picked, log_probs = masked_log_probs(logits, torch.tensor([[1]]), allowed)
-    assert float(picked) == pytest.approx(math.log(3 / 4))  # renormalised over 2 actions
+    assert float(picked.detach()) == pytest.approx(math.log(3 / 4))  # renormalised over 2 actions
     ref = torch.log(torch.tensor([[[0.5, 0.5, 0.0]]]))
     kl = kl_to_reference(log_probs, ref, torch.ones(1, 1, dtype=torch.bool))
     expected = 0.25 * math.log(0.25 / 0.5) + 0.75 * math.log(0.75 / 0.5)
-    assert float(kl) == pytest.approx(expected)
+    assert float(kl.detach()) == pytest.approx(expected)
     kl.backward()
     assert torch.isfinite(logits.grad).all()  # masked −inf entries give no NaN
     same = kl_to_reference(log_probs, log_probs.detach(), torch.ones(1, 1, dtype=torch.bool))
-    assert float(same) == pytest.approx(0.0, abs=1e-7)
+    assert float(same.detach()) == pytest.approx(0.0, abs=1e-7)
 
 
 # ---------------------------------------------------------------------- rewards
@@ -289,3 +289,17 @@ def test_every_rl_learner_runs_and_logs_its_statistics(algo: str, tmp_path: Path
     assert math.isfinite(metrics["final_reward"]) and metrics["train_steps"] == 2
     saved = json.loads((out / "config.seqil.json").read_text())
     assert saved["algo"] == algo and saved["kl_coef"] == 0.05
+
+
+def test_the_readme_reward_example_is_a_valid_reward() -> None:
+    import re
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text(encoding="utf-8")
+    block = next(b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if "def brevity" in b)
+    namespace: dict = {}
+    exec(block, namespace)  # the documented function, as written
+    total, raw = RewardSet([(namespace["brevity"], 1.0), ("rouge1", 1.0)])(
+        ["src", "src"], ["a b", ""], [[5, 6], []], {"references": [["a b"], ["c"]]}
+    )
+    assert raw["brevity"] == [pytest.approx(1 / 3), None]
+    assert total == [pytest.approx(1 / 3 + 1.0), pytest.approx(0.0)]
