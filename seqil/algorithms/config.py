@@ -79,6 +79,10 @@ class ImitationConfig(Seq2SeqTrainingArguments):
             '\'{"dev_size": 1000, "test_size": 2000}\' (a mapping in YAML)'
         },
     )
+    command: str | None = field(
+        default=None,
+        metadata={"help": "the command line that started the run (set by `seqil train`)"},
+    )
     resume: bool = field(default=False, metadata={"help": "continue the run saved in --output-dir"})
     overwrite_output_dir: bool = field(
         default=False, metadata={"help": "replace a finished run in --output-dir"}

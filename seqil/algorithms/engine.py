@@ -646,6 +646,13 @@ def save_run(
             for record in records:
                 handle.write(json.dumps(record, ensure_ascii=False) + "\n")
         os.replace(tmp, out / "predictions.jsonl")
+    from seqil.models.card import model_card
+
+    card = out / "README.md.tmp"
+    card.write_text(
+        model_card(json.loads(prepared.config.to_json_string()), metrics), encoding="utf-8"
+    )
+    os.replace(card, out / "README.md")
     # metrics.json last: its presence marks a finished run.
     write_json_atomic(out / "metrics.json", metrics)
     return out

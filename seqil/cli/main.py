@@ -161,7 +161,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
         helper.prog = f"seqil train --algo {args.algo}"
         print(helper.format_help())
         return 0
+    import shlex
+
     config = parse_config(config_class, args.rest, yaml_file=args.config, algo=args.algo)
+    if config.command is None:
+        words = ["seqil", "train", "--algo", args.algo]
+        words += ["--config", args.config] if args.config else []
+        config.command = " ".join(shlex.quote(w) for w in [*words, *args.rest])
     metrics = train(config)
     print(f"\n{args.algo} on {config.task} ({config.eval_split}), saved in {config.output_dir}:")
     for key, value in metrics.items():

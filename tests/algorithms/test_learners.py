@@ -188,3 +188,23 @@ def test_train_cli_saves_a_loadable_run(tmp_path: Path) -> None:
     tokenizer = AutoTokenizer.from_pretrained(out)
     assert model.config.vocab_size >= len(tokenizer)
     assert (out / "predictions.jsonl").read_text().count("\n") == 16
+
+
+def test_every_run_carries_a_model_card(tmp_path: Path) -> None:
+    from seqil.cli.main import main
+
+    out = tmp_path / "carded"
+    argv = ["train", "--algo", "dagger", "--task", "ner", "--output-dir", str(out),
+            "--max-train-examples", "32", "--max-eval-examples", "8", "--max-steps", "4",
+            "--rounds", "2", "--disable-tqdm", "true"]  # fmt: skip
+    assert main(argv) == 0
+    card = (out / "README.md").read_text()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert card.startswith("---\nlibrary_name: transformers\n")
+    assert "- dagger" in card and "# ner policy trained with `dagger` (seqil)" in card
+    assert "DAgger (Ross, Gordon and Bagnell 2011)" in card
+    assert f"| token_accuracy | {metrics['token_accuracy']:.4g} |" in card
+    assert f"{metrics['tf_error']:.4g} | {metrics['fr_error']:.4g}" in card  # exposure bias
+    assert "seqil train --algo dagger --task ner --output-dir" in card  # the command
+    saved = json.loads((out / "config.seqil.json").read_text())
+    assert saved["command"].startswith("seqil train --algo dagger")

@@ -1,0 +1,106 @@
+"""Model cards for saved runs: what was trained, how, on what, and how well.
+
+Every run folder gets a ``README.md`` in the Hugging Face model-card layout (YAML metadata,
+then Markdown), so a folder pushed to the hub — through the Trainer's own ``push_to_hub`` /
+``hub_model_id`` arguments — shows it as its card.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+ALGORITHM_LINES = {
+    "bc": "behaviour cloning (teacher forcing on the references)",
+    "dagger": "DAgger (Ross, Gordon and Bagnell 2011): roll-ins of β π* + (1 − β) π̂, oracle "
+    "labels at every visited state, aggregation",
+    "scheduled_sampling": "scheduled sampling (Bengio et al. 2015)",
+    "aggrevate": "AggreVaTe / AggreVaTeD with exact Q* soft targets, LOLS for approximate "
+    "oracles (Ross & Bagnell 2014; Sun et al. 2017; Chang et al. 2015)",
+    "reinforce": "REINFORCE with a moving-average baseline (Williams 1992)",
+    "scst": "self-critical sequence training (Rennie et al. 2017)",
+    "mixed": "mixed ML + RL, L = γ L_rl + (1 − γ) L_ml (Paulus et al. 2017)",
+    "gnmt_mixed": "GNMT's mixed objective, α O_ml + O_rl (Wu et al. 2016)",
+    "mixer": "MIXER (Ranzato et al. 2016)",
+    "bc_rl": "RL steps interleaved with behaviour-cloning steps",
+}
+EXPOSURE_KEYS = ("tf_error", "fr_error", "error_gap")
+DEFAULT_MODEL = "a tiny T5 built from a config (seqil's default)"
+
+
+def _fmt(value: Any) -> str:
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
+
+
+def model_card(config: Mapping[str, Any], metrics: Mapping[str, Any]) -> str:
+    """The card of a run from its saved config (``config.seqil.json``) and metrics."""
+    algo = str(config.get("algo", "?"))
+    task = str(config.get("task", "?"))
+    data = config.get("data") or config.get("dataset") or "the task's embedded default data"
+    tags = ["seqil", "imitation-learning", algo.replace("_", "-"), task]
+    lines = [
+        "---",
+        "library_name: transformers",
+        "pipeline_tag: text2text-generation",
+        "tags:",
+        *[f"- {tag}" for tag in tags],
+    ]
+    if config.get("dataset"):
+        lines += ["datasets:", f"- {config['dataset']}"]
+    lines += [
+        "---",
+        "",
+        f"# {task} policy trained with `{algo}` (seqil)",
+        "",
+        f"- **Algorithm:** {ALGORITHM_LINES.get(algo, algo)}.",
+        f"- **Task:** `{task}`"
+        + (f" with options `{config['task_options']}`" if config.get("task_options") else "")
+        + ".",
+        f"- **Data:** {data}"
+        + (
+            f" (first {config['max_train_examples']} training examples)"
+            if config.get("max_train_examples")
+            else ""
+        )
+        + ".",
+        f"- **Starting model:** {config.get('model') or DEFAULT_MODEL}.",
+        f"- **Training:** {_fmt(metrics.get('train_steps', '?'))} steps, learning rate "
+        f"{config.get('learning_rate')}, batch {config.get('per_device_train_batch_size')}, "
+        f"seed {config.get('seed')}.",
+        "",
+        f"## Metrics ({config.get('eval_split', 'validation')} split, greedy decoding)",
+        "",
+        "| metric | value |",
+        "|---|---|",
+    ]
+    for key, value in metrics.items():
+        if key in EXPOSURE_KEYS or key.startswith("bleu_") or key == "train_steps":
+            continue
+        lines.append(f"| {key} | {_fmt(value)} |")
+    if all(k in metrics for k in EXPOSURE_KEYS):
+        lines += [
+            "",
+            "## Exposure bias",
+            "",
+            "Per-token disagreement with the task's oracle on reference prefixes (teacher "
+            "forced, TF) and on the policy's own prefixes (free running, FR); `seqil "
+            "evaluate --model <this folder>` gives the full report.",
+            "",
+            "| TF error | FR error | gap (FR − TF) |",
+            "|---|---|---|",
+            "| " + " | ".join(_fmt(metrics[k]) for k in EXPOSURE_KEYS) + " |",
+        ]
+    command = config.get("command")
+    lines += [
+        "",
+        "## Reproduce",
+        "",
+        "```bash",
+        command or "# trained through the Python API; the full config is config.seqil.json",
+        "```",
+        "",
+        "The folder holds the model (`from_pretrained`-loadable), the tokenizer, the final "
+        "config (`config.seqil.json`), the metrics (`metrics.json`) and per-example "
+        "predictions (`predictions.jsonl`).",
+    ]
+    return "\n".join(lines) + "\n"
