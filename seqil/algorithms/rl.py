@@ -210,11 +210,18 @@ class RLCollator(Collator):
         return batch
 
 
-class RLTrainer(ImitationTrainer):
-    """``ImitationTrainer`` whose loss is the RL objective of the module docstring."""
+class RLObjective:
+    """The RL loss of the module docstring for one batch, independent of any trainer:
+    ``RLTrainer`` calls it, and so can the ``compute_loss`` of a user's own Trainer (see
+    ``seqil.callbacks.RLLossCallback``).
 
-    def __init__(self, *args: Any, prepared: Prepared, rl_config: RLConfig, **kwargs: Any):
-        super().__init__(*args, **kwargs)
+    Args:
+        prepared: the task, tokenizer, policy and oracle (``prepared.train`` with its raw
+            columns when batches carry an ``example_index``).
+        rl_config: the RL options.
+    """
+
+    def __init__(self, prepared: Prepared, rl_config: RLConfig) -> None:
         self.prepared = prepared
         self.rl = rl_config
         self.rewards = RewardSet(parse_reward_spec(rl_config.reward), oracle=prepared.oracle)
@@ -225,13 +232,22 @@ class RLTrainer(ImitationTrainer):
         self.reference_model = None
         if rl_config.kl_coef > 0:
             self.reference_model = copy.deepcopy(prepared.model).eval().requires_grad_(False)
-        self._stats: dict[str, list[float]] = defaultdict(list)
+        self.stats: dict[str, list[float]] = defaultdict(list)
         # The dataset's own columns (source, references, …) reach the reward functions.
-        self._raw_columns = [
-            c
-            for c in prepared.train.column_names
-            if c not in ("input_ids", "labels", "attention_mask")
-        ]
+        train = prepared.train
+        self._raw_columns = (
+            []
+            if train is None
+            else [
+                c for c in train.column_names if c not in ("input_ids", "labels", "attention_mask")
+            ]
+        )
+
+    def pop_stats(self) -> dict[str, float]:
+        """Means of the statistics gathered since the last call."""
+        out = {k: sum(v) / len(v) for k, v in self.stats.items() if v}
+        self.stats.clear()
+        return out
 
     # ------------------------------------------------------------------ schedule
     def step_kind(self, step: int) -> str:
@@ -247,19 +263,13 @@ class RLTrainer(ImitationTrainer):
         return self.rl.mixer_delta_start + self.rl.mixer_delta_increment * stage
 
     # ------------------------------------------------------------------ loss
-    def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
-        inputs = dict(inputs)
-        index = inputs.pop("example_index")
-        if model.training and self.step_kind(self.state.global_step) == "bc":
-            self._stats["bc_step"].append(1.0)
-            return super().compute_loss(model, inputs, return_outputs, num_items_in_batch)
-        if not model.training:  # evaluation loss: plain teacher forcing
-            return super().compute_loss(model, inputs, return_outputs, num_items_in_batch)
-        self._stats["bc_step"].append(0.0)
-        loss, outputs = self._rl_loss(model, inputs, index)
-        return (loss, outputs) if return_outputs else loss
+    def loss(
+        self, model, inputs: dict[str, Any], index: torch.Tensor | None, step: int
+    ) -> tuple[torch.Tensor, Any]:
+        """(loss, model outputs) of one training batch at training step ``step``.
 
-    def _rl_loss(self, model, inputs: dict[str, Any], index: torch.Tensor):
+        ``index``: the rows' positions in ``prepared.train`` (their raw columns go to the
+        rewards); None: the references are decoded from the labels instead."""
         prepared, rl = self.prepared, self.rl
         eos, pad = prepared.eos_id, prepared.pad_id
         device = inputs["input_ids"].device
@@ -270,7 +280,7 @@ class RLTrainer(ImitationTrainer):
         batch = len(refs)
 
         # 1. Samples (MIXER: the reference's first m − Δ tokens forced, then sampled).
-        delta = self.mixer_delta(self.state.global_step)
+        delta = self.mixer_delta(step)
         forced = forced_lengths = None
         if delta > 0:
             keep = torch.tensor([max(len(r) - delta, 0) for r in refs])
@@ -302,10 +312,7 @@ class RLTrainer(ImitationTrainer):
         outputs_ids = [row[:n] for row, n in zip(tokens.tolist(), content, strict=True)]
 
         # 2. Rewards (and 3. the baseline).
-        rows = prepared.train.select(index.tolist())
-        columns = {c: rows[c] for c in self._raw_columns}
-        columns["reference_ids"] = refs
-        prompts = list(rows["source"]) if "source" in columns else [""] * batch
+        columns, prompts = self._columns(input_ids, refs, index)
         total, raw = self._score(prompts, outputs_ids, columns)
         returns = self._returns(prompts, outputs_ids, columns, total, tokens.shape[1], device)
         rewards = torch.tensor(total, device=device)
@@ -345,9 +352,9 @@ class RLTrainer(ImitationTrainer):
             _, ref_log_probs = masked_log_probs(ref_logits, tokens, allowed)
             kl = kl_to_reference(log_probs, ref_log_probs, rl_positions)
             loss = loss + rl.kl_coef * kl
-            self._stats["kl"].append(float(kl))
+            self.stats["kl"].append(float(kl))
 
-        stats = self._stats
+        stats = self.stats
         stats["reward"].append(float(rewards.mean()))
         stats["reward_std"].append(float(rewards.std()) if batch > 1 else 0.0)
         for name, values in raw.items():
@@ -362,6 +369,24 @@ class RLTrainer(ImitationTrainer):
         if delta > 0:
             stats["mixer_delta"].append(float(delta))
         return loss, outputs
+
+    def _columns(
+        self, input_ids: torch.Tensor, refs: list[list[int]], index: torch.Tensor | None
+    ) -> tuple[dict[str, Any], list[str]]:
+        """The reward functions' keyword columns and the prompts of a batch."""
+        task, tokenizer = self.prepared.task, self.prepared.tokenizer
+        if index is not None and self._raw_columns:
+            rows = self.prepared.train.select(index.tolist())
+            columns: dict[str, Any] = {c: rows[c] for c in self._raw_columns}
+        else:
+            pad = self.prepared.pad_id
+            columns = {"references": [[task.decode(r, tokenizer)] for r in refs]}
+            columns["source"] = [
+                task.decode([i for i in row if i != pad], tokenizer) for row in input_ids.tolist()
+            ]
+        columns["reference_ids"] = refs
+        prompts = list(columns["source"]) if "source" in columns else [""] * len(refs)
+        return columns, prompts
 
     def _start_id(self, model) -> int:
         start = model.config.decoder_start_token_id
@@ -428,7 +453,7 @@ class RLTrainer(ImitationTrainer):
             content = greedy.content_lengths().tolist()
             ids = [row[:n] for row, n in zip(greedy.tokens.tolist(), content, strict=True)]
         greedy_total, _ = self._score(prompts, ids, columns)
-        self._stats["greedy_reward"].append(sum(greedy_total) / batch)
+        self.stats["greedy_reward"].append(sum(greedy_total) / batch)
         return torch.tensor(greedy_total, device=rewards.device)[:, None]
 
     def _allowed(self, input_ids: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor | None:
@@ -457,13 +482,31 @@ class RLTrainer(ImitationTrainer):
         out = model(input_ids=input_ids, attention_mask=attention, labels=labels)
         return out.loss
 
-    # ------------------------------------------------------------------ logging
+
+class RLTrainer(ImitationTrainer):
+    """``ImitationTrainer`` whose training loss is :class:`RLObjective`'s (BC steps, when
+    ``bc_steps`` > 0, and evaluation losses are teacher forcing)."""
+
+    def __init__(self, *args: Any, prepared: Prepared, rl_config: RLConfig, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self.objective = RLObjective(prepared, rl_config)
+
+    def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+        inputs = dict(inputs)
+        index = inputs.pop("example_index", None)
+        objective = self.objective
+        if not model.training:  # evaluation loss: plain teacher forcing
+            return super().compute_loss(model, inputs, return_outputs, num_items_in_batch)
+        if objective.step_kind(self.state.global_step) == "bc":
+            objective.stats["bc_step"].append(1.0)
+            return super().compute_loss(model, inputs, return_outputs, num_items_in_batch)
+        objective.stats["bc_step"].append(0.0)
+        loss, outputs = objective.loss(model, inputs, index, self.state.global_step)
+        return (loss, outputs) if return_outputs else loss
+
     def log(self, logs: dict[str, float], *args: Any, **kwargs: Any) -> None:
-        if self._stats and "loss" in logs:
-            for key, values in self._stats.items():
-                if values:
-                    logs[key] = sum(values) / len(values)
-            self._stats.clear()
+        if "loss" in logs:
+            logs.update(self.objective.pop_stats())
         super().log(logs, *args, **kwargs)
 
 
@@ -507,6 +550,7 @@ __all__ = [
     "BASELINES",
     "IGNORE_INDEX",
     "RLConfig",
+    "RLObjective",
     "RLTrainer",
     "advantages_from",
     "combined_loss",

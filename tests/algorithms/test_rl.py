@@ -189,18 +189,25 @@ def test_schedules_of_bc_rl_and_mixer(tmp_path: Path) -> None:
         model=prepared.model, args=config, train_dataset=prepared.train,
         data_collator=RLCollator(prepared.pad_id), prepared=prepared, rl_config=config,
     )  # fmt: skip
-    assert [trainer.step_kind(s) for s in range(6)] == ["rl", "rl", "bc", "rl", "rl", "bc"]
-    assert trainer.reference_model is None  # kl_coef = 0: no copy of the policy
-    assert trainer.mixer_delta(500) == 0
+    assert [trainer.objective.step_kind(s) for s in range(6)] == [
+        "rl",
+        "rl",
+        "bc",
+        "rl",
+        "rl",
+        "bc",
+    ]
+    assert trainer.objective.reference_model is None  # kl_coef = 0: no copy of the policy
+    assert trainer.objective.mixer_delta(500) == 0
     mixer = _config("mixer", tmp_path / "m", "--mixer-delta-every", "10")
-    trainer.rl = mixer
-    assert [trainer.mixer_delta(s) for s in (0, 9, 10, 25)] == [2, 2, 4, 6]
+    trainer.objective.rl = mixer
+    assert [trainer.objective.mixer_delta(s) for s in (0, 9, 10, 25)] == [2, 2, 4, 6]
     with_kl = _config("scst", tmp_path / "k", "--kl-coef", "0.1")
     kl_trainer = RLTrainer(
         model=prepared.model, args=with_kl, train_dataset=prepared.train,
         data_collator=RLCollator(prepared.pad_id), prepared=prepared, rl_config=with_kl,
     )  # fmt: skip
-    frozen = kl_trainer.reference_model
+    frozen = kl_trainer.objective.reference_model
     assert frozen is not None and frozen is not prepared.model
     assert not any(p.requires_grad for p in frozen.parameters())
 
@@ -222,9 +229,9 @@ def test_potential_shaping_returns(tmp_path: Path, reward_module: str) -> None:
     person, other = tok.convert_tokens_to_ids(["B-person", "O"])
     outputs = [[person, other, person, other]]
     columns = {"references": [["O O O O"]], "reference_ids": [[other] * 4]}
-    total, _ = trainer._score(["src"], outputs, columns)
+    total, _ = trainer.objective._score(["src"], outputs, columns)
     assert total == [0.5]
-    returns = trainer._returns(["src"], outputs, columns, total, 5, "cpu")
+    returns = trainer.objective._returns(["src"], outputs, columns, total, 5, "cpu")
     # M of the prefixes of length 0..4: 0, 1, 1/2, 2/3, 1/2; G_t = M(y) − M(y_<t).
     assert returns[0].tolist() == pytest.approx([0.5, -0.5, 0.0, 0.5 - 2 / 3, 0.0])
 
