@@ -1,18 +1,30 @@
-"""Callbacks for a plain Hugging Face ``Seq2SeqTrainer``.
+"""Callbacks (and a trainer mixin) for a plain Hugging Face ``Seq2SeqTrainer`` script.
 
-``ExposureBiasCallback`` measures exposure bias at every evaluation::
+- ``ExposureBiasCallback``: exposure-bias figures at every evaluation (``eval_exposure/…``);
+- ``DAggerCallback``: every N epochs or steps, roll in with the current model on training
+  inputs, label with the oracle and add the trajectories to an ``AggregatedDataset``;
+- ``ScheduledSamplingCallback``: scheduled sampling's ε schedule driving the batches;
+- ``RLLossCallback``: a mixed ML + RL loss (or any RL learner's) in place of the Trainer's.
 
-    callback = ExposureBiasCallback(task, tokenizer, task.load(split="validation"))
-    trainer = Seq2SeqTrainer(..., callbacks=[callback])
-    callback.attach(trainer)   # so the figures reach report_to (TensorBoard, W&B, …)
+The last two rewrite batches or the loss, which a callback cannot do alone: mix
+``SeqilTrainerMixin`` into the Trainer class (or use ``SeqilSeq2SeqTrainer``) and call
+``callback.attach(trainer)``::
+
+    dataset = AggregatedDataset(task.encode(train, tokenizer), start_id=tokenizer.pad_token_id)
+    trainer = SeqilSeq2SeqTrainer(model=model, args=args, train_dataset=dataset,
+                                  data_collator=Collator(tokenizer.pad_token_id))
+    DAggerCallback(task, tokenizer, dataset, every_epochs=1).attach(trainer)
+    ExposureBiasCallback(task, tokenizer, task.load(split="validation")).attach(trainer)
     trainer.train()
 """
 
 from __future__ import annotations
 
+from types import SimpleNamespace
 from typing import Any
 
-from transformers import TrainerCallback
+import torch
+from transformers import Seq2SeqTrainer, TrainerCallback
 
 from seqil.errors import SeqilError
 
@@ -120,3 +132,314 @@ class ExposureBiasCallback(TrainerCallback):
         if self.trainer is not None:
             self.trainer.log(figures)
         return control
+
+
+# ---------------------------------------------------------------------- the trainer mixin
+class SeqilTrainerMixin:
+    """Lets seqil callbacks rewrite training batches (``seqil_input_hooks``) and replace the
+    training loss (``seqil_loss_hook``). Mix it in before the Trainer class::
+
+        class MyTrainer(SeqilTrainerMixin, Seq2SeqTrainer): ...
+    """
+
+    def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+        inputs = dict(inputs)
+        if model.training:
+            for hook in getattr(self, "seqil_input_hooks", ()):
+                inputs = hook(self, model, inputs)
+            loss_hook = getattr(self, "seqil_loss_hook", None)
+            if loss_hook is not None:
+                result = loss_hook(self, model, inputs)
+                if result is not None:
+                    loss, outputs = result
+                    return (loss, outputs) if return_outputs else loss
+        inputs.pop("example_index", None)
+        return super().compute_loss(  # type: ignore[misc]
+            model, inputs, return_outputs=return_outputs, num_items_in_batch=num_items_in_batch
+        )
+
+    def log(self, logs: dict[str, float], *args: Any, **kwargs: Any) -> None:
+        # Added here, not in a callback's on_log: by then log_history and the report_to
+        # integrations have already taken the dict.
+        if "loss" in logs:
+            for provider in getattr(self, "seqil_log_providers", ()):
+                logs.update(provider())
+        super().log(logs, *args, **kwargs)  # type: ignore[misc]
+
+
+def _add_log_provider(trainer: Any, provider: Any) -> None:
+    trainer.seqil_log_providers = [*getattr(trainer, "seqil_log_providers", []), provider]
+
+
+class SeqilSeq2SeqTrainer(SeqilTrainerMixin, Seq2SeqTrainer):
+    """``Seq2SeqTrainer`` with :class:`SeqilTrainerMixin`."""
+
+
+def _require_mixin(trainer: Any, what: str) -> None:
+    if not isinstance(trainer, SeqilTrainerMixin):
+        raise SeqilError(
+            f"{what} rewrites batches or the loss: build the trainer from a class that mixes "
+            "in seqil.callbacks.SeqilTrainerMixin (e.g. SeqilSeq2SeqTrainer)"
+        )
+
+
+def _prepared(task: Any, tokenizer: Any, model: Any, args: Any, train: Any = None) -> Any:
+    """The engine's view of a user's own task, tokenizer, model and arguments."""
+    from seqil.algorithms.engine import Prepared
+
+    return Prepared(
+        config=args, task=task, tokenizer=tokenizer, model=model, oracle=task.oracle(tokenizer),
+        train_raw=train, train=train, eval_raw=None, eval=None,
+    )  # fmt: skip
+
+
+# ---------------------------------------------------------------------- DAgger
+class AggregatedDataset(torch.utils.data.Dataset):
+    """Training examples that grow: the encoded references plus every DAgger round.
+
+    Every row has ``input_ids``, ``decoder_input_ids`` and ``labels`` (reference rows get
+    decoder inputs = [start] + reference, shifted), plus ``round`` (0 for the references).
+    Map-style on purpose: the Trainer's sampler reads ``len()`` when each epoch starts, so
+    rows added during training are drawn from the next epoch on (that epoch keeps the step
+    count the run started with; set ``max_steps`` for a fixed budget).
+
+    Args:
+        encoded: the encoded training split (``input_ids``, ``labels``).
+        start_id: the decoder start token (T5: the pad id).
+    """
+
+    def __init__(self, encoded: Any, start_id: int) -> None:
+        self.start_id = int(start_id)
+        self.rows: list[dict[str, Any]] = []
+        for row in encoded:
+            labels = list(row["labels"])
+            self.rows.append(
+                {
+                    "input_ids": list(row["input_ids"]),
+                    "decoder_input_ids": [self.start_id, *labels[:-1]],
+                    "labels": labels,
+                    "round": 0,
+                }
+            )
+        self.references = encoded
+        self.rounds = 0
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        return self.rows[index]
+
+    def add_round(self, collected: Any) -> int:
+        """Append the rows of a ``collect`` result as the next round; returns its number."""
+        self.rounds += 1
+        for row in collected:
+            self.rows.append(
+                {
+                    "input_ids": list(row["input_ids"]),
+                    "decoder_input_ids": list(row["decoder_input_ids"]),
+                    "labels": list(row["labels"]),
+                    "round": self.rounds,
+                }
+            )
+        return self.rounds
+
+
+class DAggerCallback(TrainerCallback):
+    """DAgger inside any Trainer: every ``every_epochs`` epochs (or ``every_steps`` steps),
+    roll in with π_i = β_i π* + (1 − β_i) π̂ on ``examples_per_round`` training inputs, label
+    every visited state with the oracle and add the trajectories to ``dataset``.
+
+    Args:
+        task, tokenizer: the task and the model's tokenizer.
+        dataset: the Trainer's ``train_dataset``, an :class:`AggregatedDataset`.
+        every_epochs / every_steps: when to collect (one of them; default every epoch).
+        beta: β_i of round i = 1, 2, …: a number or a function of i (default 0.5^i).
+        examples_per_round: inputs rolled in per round (default: every reference input).
+        mixing: ``state`` or ``roll``; sample: sampled instead of greedy roll-ins.
+        seed: the roll-ins' random source (round i uses seed + i).
+    """
+
+    def __init__(
+        self,
+        task: Any,
+        tokenizer: Any,
+        dataset: AggregatedDataset,
+        *,
+        every_epochs: int | None = None,
+        every_steps: int | None = None,
+        beta: float | Any = None,
+        examples_per_round: int | None = None,
+        mixing: str = "state",
+        sample: bool = False,
+        seed: int = 0,
+    ) -> None:
+        if not isinstance(dataset, AggregatedDataset):
+            raise SeqilError("DAggerCallback needs the trainer's AggregatedDataset")
+        if every_epochs is None and every_steps is None:
+            every_epochs = 1
+        if every_epochs is not None and every_steps is not None:
+            raise SeqilError("give DAggerCallback every_epochs or every_steps, not both")
+        for name, value in (("every_epochs", every_epochs), ("every_steps", every_steps)):
+            if value is not None and value < 1:
+                raise SeqilError(f"{name} must be >= 1, got {value}")
+        self.task, self.tokenizer, self.dataset = task, tokenizer, dataset
+        self.every_epochs, self.every_steps = every_epochs, every_steps
+        self.beta = beta if beta is not None else (lambda i: 0.5**i)
+        self.examples_per_round = examples_per_round
+        self.mixing, self.sample, self.seed = mixing, sample, seed
+        self.trainer: Any = None
+        self.log: list[dict[str, float]] = []
+
+    def attach(self, trainer: Any) -> DAggerCallback:
+        self.trainer = trainer
+        if self not in trainer.callback_handler.callbacks:
+            trainer.add_callback(self)
+        return self
+
+    def beta_of(self, round_index: int) -> float:
+        value = self.beta(round_index) if callable(self.beta) else float(self.beta)
+        if not 0.0 <= value <= 1.0:
+            raise SeqilError(f"beta of round {round_index} is {value}, outside [0, 1]")
+        return float(value)
+
+    def collect_round(self, model: Any, args: Any) -> int:
+        """One DAgger round now: roll in, label, aggregate. Returns the round number."""
+        from seqil.algorithms.collect import collect
+
+        round_index = self.dataset.rounds + 1
+        inputs = self.dataset.references
+        if self.examples_per_round is not None and self.examples_per_round < len(inputs):
+            generator = torch.Generator().manual_seed(self.seed + round_index)
+            chosen = torch.randperm(len(inputs), generator=generator)[: self.examples_per_round]
+            inputs = inputs.select(sorted(chosen.tolist()))
+        prepared = _prepared(self.task, self.tokenizer, model, args)
+        beta = self.beta_of(round_index)
+        collected = collect(
+            prepared, inputs.select_columns(["input_ids", "labels"]), beta=beta,
+            mixing=self.mixing, sample=self.sample, seed=self.seed + round_index,
+            desc=f"DAgger round {round_index}",
+        )  # fmt: skip
+        self.dataset.add_round(collected)
+        entry = {"round": float(round_index), "beta": beta, "examples": float(len(collected))}
+        self.log.append(entry)
+        if self.trainer is not None:
+            self.trainer.log({f"dagger/{k}": v for k, v in entry.items()})
+        return round_index
+
+    def on_epoch_end(self, args, state, control, model=None, **kwargs):  # type: ignore[override]
+        if self.every_epochs is not None and model is not None:
+            epoch = int(round(state.epoch or 0))
+            if epoch > 0 and epoch % self.every_epochs == 0:
+                self.collect_round(model, args)
+        return control
+
+    def on_step_end(self, args, state, control, model=None, **kwargs):  # type: ignore[override]
+        if self.every_steps is not None and model is not None:
+            if state.global_step > 0 and state.global_step % self.every_steps == 0:
+                self.collect_round(model, args)
+        return control
+
+
+# ---------------------------------------------------------------------- scheduled sampling
+class ScheduledSamplingCallback(TrainerCallback):
+    """Scheduled sampling (Bengio et al. 2015) in a :class:`SeqilTrainerMixin` trainer: each
+    training batch's decoder inputs become the model's own greedy guesses with probability
+    1 − ε_i (two-pass parallel form, as ``seqil train --algo scheduled_sampling``), ε_i on
+    ``schedule`` over the run's steps; labels from the reference or the oracle. ε is logged
+    as ``scheduled_sampling/epsilon``.
+    """
+
+    def __init__(
+        self,
+        task: Any,
+        tokenizer: Any,
+        *,
+        schedule: str = "linear",
+        start: float = 1.0,
+        end: float = 0.25,
+        p: float = 0.999,
+        k: float = 500.0,
+        labels_from: str = "reference",
+        seed: int = 0,
+    ) -> None:
+        from seqil.algorithms.scheduled_sampling import LABEL_SOURCES
+        from seqil.algorithms.schedules import SCHEDULES
+
+        if schedule not in SCHEDULES:
+            raise SeqilError(f"schedule must be one of {', '.join(SCHEDULES)}")
+        if labels_from not in LABEL_SOURCES:
+            raise SeqilError(f"labels_from must be one of {', '.join(LABEL_SOURCES)}")
+        self.task, self.tokenizer, self.seed = task, tokenizer, seed
+        self.options = SimpleNamespace(
+            epsilon_schedule=schedule, epsilon_start=start, epsilon_end=end, epsilon_p=p,
+            epsilon_k=k, labels_from=labels_from,
+        )  # fmt: skip
+        self.hook: Any = None
+        self.trainer: Any = None
+
+    def attach(self, trainer: Any) -> ScheduledSamplingCallback:
+        from seqil.algorithms.scheduled_sampling import MixInputs
+
+        _require_mixin(trainer, "ScheduledSamplingCallback")
+        prepared = _prepared(self.task, self.tokenizer, trainer.model, trainer.args)
+        self.hook = MixInputs(prepared, self.options, seed=self.seed)  # type: ignore[arg-type]
+        hooks = list(getattr(trainer, "seqil_input_hooks", []))
+        trainer.seqil_input_hooks = [*hooks, self.hook]
+        _add_log_provider(
+            trainer, lambda: {"scheduled_sampling/epsilon": float(self.hook.last_epsilon)}
+        )
+        self.trainer = trainer
+        if self not in trainer.callback_handler.callbacks:
+            trainer.add_callback(self)
+        return self
+
+
+# ---------------------------------------------------------------------- mixed ML + RL
+class RLLossCallback(TrainerCallback):
+    """Replace a :class:`SeqilTrainerMixin` trainer's training loss by an RL objective —
+    by default Paulus et al.'s mixed L = γ L_rl + (1 − γ) L_ml with a self-critical
+    baseline — and log its reward statistics with the loss.
+
+    Args:
+        task, tokenizer: the task and the model's tokenizer.
+        options: any field of ``seqil.algorithms.rl.RLConfig`` (``reward``, ``baseline``,
+            ``rl_weight``, ``ml_weight``, ``kl_coef``, ``shaping`` …); ``gamma`` sets
+            rl_weight = γ and ml_weight = 1 − γ.
+    """
+
+    def __init__(self, task: Any, tokenizer: Any, *, gamma: float | None = 0.9984, **options):
+        from seqil.algorithms.rl import rl_options
+
+        if gamma is not None:
+            if not 0.0 <= gamma <= 1.0:
+                raise SeqilError(f"gamma must be in [0, 1], got {gamma}")
+            options.setdefault("rl_weight", gamma)
+            options.setdefault("ml_weight", 1.0 - gamma)
+        options.setdefault("baseline", "greedy")
+        self.task, self.tokenizer = task, tokenizer
+        self._given = set(options)
+        self.options = rl_options(**options)  # validated now: bad options fail early
+        self.objective: Any = None
+
+    def attach(self, trainer: Any) -> RLLossCallback:
+        from seqil.algorithms.rl import RLObjective
+
+        _require_mixin(trainer, "RLLossCallback")
+        options = SimpleNamespace(**vars(self.options))
+        options.seed = trainer.args.seed if "seed" not in self._given else options.seed
+        prepared = _prepared(self.task, self.tokenizer, trainer.model, trainer.args)
+        self.objective = RLObjective(prepared, options)
+
+        def loss_hook(trainer: Any, model: Any, inputs: dict[str, Any]):
+            inputs = dict(inputs)
+            index = inputs.pop("example_index", None)
+            return self.objective.loss(model, inputs, index, trainer.state.global_step)
+
+        trainer.seqil_loss_hook = loss_hook
+        _add_log_provider(
+            trainer, lambda: {f"rl/{k}": v for k, v in self.objective.pop_stats().items()}
+        )
+        if self not in trainer.callback_handler.callbacks:
+            trainer.add_callback(self)
+        return self

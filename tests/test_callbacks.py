@@ -68,3 +68,143 @@ def test_needs_the_loaded_split() -> None:
         ExposureBiasCallback(task, tok, task.encode(raw, tok).remove_columns(["references"]))
     with pytest.raises(SeqilError, match="max_examples"):
         ExposureBiasCallback(task, tok, raw, max_examples=0)
+
+
+# ---------------------------------------------------------------------- training callbacks
+def _readme_block(marker: str) -> str:
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    return next(b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if marker in b)
+
+
+def test_the_readme_script_runs_dagger_and_logs_exposure(tmp_path, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    exec(_readme_block("DAggerCallback(task, tokenizer, dataset"), namespace)
+    dagger, exposure, dataset = namespace["dagger"], namespace["exposure"], namespace["dataset"]
+    references = len(dataset.references)
+    assert dataset.rounds == 3 and [e["beta"] for e in dagger.log] == [0.5, 0.25, 0.125]
+    assert len(dataset) > references  # one trajectory per input per round
+    assert len(exposure.history) == 3
+    history = namespace["trainer"].state.log_history
+    assert any("eval_exposure/fr_error" in h for h in history)
+    assert any("dagger/round" in h for h in history)
+    # The aggregated labels are the oracle's actions on the roll-in's prefixes.
+    task, tokenizer = namespace["task"], namespace["tokenizer"]
+    row = next(r for r in dataset.rows if r["round"] == 1)
+    oracle = task.oracle(tokenizer)
+    reference = next(
+        r["labels"][:-1] for r in dataset.references if list(r["input_ids"]) == row["input_ids"]
+    )
+    prefix = row["decoder_input_ids"][1:]
+    for t, label in enumerate(row["labels"]):
+        if label >= 0:
+            assert label in oracle.optimal_actions(prefix[:t], reference), t
+
+
+class SpyCollator:
+    """The engine's collator, remembering which rounds each batch drew from."""
+
+    def __init__(self, pad_id: int) -> None:
+        self.inner = Collator(pad_id)
+        self.rounds: list[list[int]] = []
+
+    def __call__(self, features):
+        self.rounds.append([f["round"] for f in features])
+        return self.inner(features)
+
+
+def _tiny(task_name: str, tmp_path, **args):
+    task = get_task(task_name)
+    train = task.load(split="train").select(range(96))
+    tok = task.build_tokenizer(train)
+    model = build_default_model(len(tok), pad_id=tok.pad_token_id, eos_id=tok.eos_token_id)
+    options = dict(
+        output_dir=str(tmp_path), per_device_train_batch_size=16, learning_rate=1e-2,
+        report_to=[], save_strategy="no", disable_tqdm=True, seed=0, logging_steps=2,
+        use_cpu=True,
+    )  # fmt: skip
+    options.update(args)
+    return task, train, tok, model, Seq2SeqTrainingArguments(**options)
+
+
+def test_dagger_rows_are_trained_on_from_the_next_epoch(tmp_path) -> None:
+    from seqil.callbacks import AggregatedDataset, DAggerCallback, SeqilSeq2SeqTrainer
+
+    # remove_unused_columns=False keeps the rows' "round" key for the spy collator.
+    task, train, tok, model, args = _tiny(
+        "descramble", tmp_path, num_train_epochs=3, remove_unused_columns=False
+    )
+    dataset = AggregatedDataset(task.encode(train, tok), start_id=tok.pad_token_id)
+    spy = SpyCollator(tok.pad_token_id)
+    trainer = SeqilSeq2SeqTrainer(model=model, args=args, train_dataset=dataset, data_collator=spy)
+    DAggerCallback(task, tok, dataset, every_steps=6, examples_per_round=32, beta=0.0).attach(
+        trainer
+    )
+    trainer.train()
+    steps_per_epoch = 96 // 16
+    assert dataset.rounds == 3 and len(dataset) == 96 + 3 * 32
+    first_epoch = [r for batch in spy.rounds[:steps_per_epoch] for r in batch]
+    later = [r for batch in spy.rounds[steps_per_epoch:] for r in batch]
+    assert set(first_epoch) == {0}  # nothing collected yet when epoch 1 was drawn
+    assert any(r > 0 for r in later)  # DAgger rows are part of training afterwards
+
+
+def test_scheduled_sampling_callback_rewrites_batches(tmp_path) -> None:
+    from seqil.callbacks import ScheduledSamplingCallback, SeqilSeq2SeqTrainer
+
+    task, train, tok, model, args = _tiny("descramble", tmp_path, max_steps=8)
+    encoded = task.encode(train, tok).select_columns(["input_ids", "labels"])
+    trainer = SeqilSeq2SeqTrainer(
+        model=model, args=args, train_dataset=encoded, data_collator=Collator(tok.pad_token_id)
+    )
+    callback = ScheduledSamplingCallback(task, tok, start=0.0, end=0.0).attach(trainer)
+    seen = []
+
+    def spy(trainer, model, inputs):
+        gold = model.prepare_decoder_input_ids_from_labels(labels=inputs["labels"])
+        seen.append(bool((inputs["decoder_input_ids"] != gold).any()))
+        return inputs
+
+    trainer.seqil_input_hooks.append(spy)  # runs after the scheduled-sampling hook
+    trainer.train()
+    assert seen and all(seen)  # ε = 0: model guesses replace gold inputs in every batch
+    logged = [h["scheduled_sampling/epsilon"] for h in trainer.state.log_history if "loss" in h]
+    assert logged and all(e == 0.0 for e in logged)
+    assert callback.hook.last_epsilon == 0.0
+
+
+def test_rl_loss_callback_in_a_plain_script(tmp_path, monkeypatch) -> None:
+    import sys
+    import textwrap
+
+    from seqil.callbacks import RLLossCallback, SeqilSeq2SeqTrainer
+
+    (tmp_path / "cb_rewards.py").write_text(
+        textwrap.dedent(
+            """
+            def person(prompts, completions, completion_ids, **columns):
+                return [sum(t == "B-person" for t in c.split()) / max(len(c.split()), 1)
+                        for c in completions]
+            """
+        )
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    sys.modules.pop("cb_rewards", None)
+    task, train, tok, model, args = _tiny("ner", tmp_path, max_steps=30)
+    encoded = task.encode(train, tok).select_columns(["input_ids", "labels"])
+    trainer = SeqilSeq2SeqTrainer(
+        model=model, args=args, train_dataset=encoded, data_collator=Collator(tok.pad_token_id)
+    )
+    RLLossCallback(task, tok, gamma=1.0, reward="cb_rewards:person", baseline="batch_mean").attach(
+        trainer
+    )
+    trainer.train()
+    rewards = [h["rl/reward"] for h in trainer.state.log_history if "rl/reward" in h]
+    assert rewards[-1] > 0.8 > rewards[0], rewards  # the policy learnt to emit the tag
+    with pytest.raises(SeqilError, match="SeqilTrainerMixin"):
+        RLLossCallback(task, tok).attach(Seq2SeqTrainer(model=model, args=args))
+    with pytest.raises(SeqilError, match="unknown RL option"):
+        RLLossCallback(task, tok, rewardz="rougeL")

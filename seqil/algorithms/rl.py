@@ -28,6 +28,7 @@ from __future__ import annotations
 import copy
 from collections import defaultdict
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Any
 
 import torch
@@ -101,25 +102,51 @@ class RLConfig(ImitationConfig):
     mixer_delta_every: int = field(default=100, metadata={"help": "MIXER: steps per Δ stage"})
 
     def __post_init__(self) -> None:
-        if self.baseline not in BASELINES:
-            raise SeqilError(f"baseline must be one of {', '.join(BASELINES)}")
-        if self.shaping not in SHAPINGS:
-            raise SeqilError(f"shaping must be one of {', '.join(SHAPINGS)}")
-        if not 0.0 <= self.baseline_momentum < 1.0:
-            raise SeqilError(f"baseline_momentum must be in [0, 1), got {self.baseline_momentum}")
-        if self.sample_temperature <= 0:
-            raise SeqilError("sample_temperature must be > 0")
-        for name in ("rl_weight", "ml_weight", "kl_coef"):
-            if getattr(self, name) < 0:
-                raise SeqilError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.rl_steps < 1 or self.bc_steps < 0:
-            raise SeqilError("rl_steps must be >= 1 and bc_steps >= 0")
-        if self.mixer_delta_start < 0 or self.mixer_delta_increment < 0:
-            raise SeqilError("mixer_delta_start and mixer_delta_increment must be >= 0")
-        if self.mixer_delta_every < 1:
-            raise SeqilError("mixer_delta_every must be >= 1")
-        parse_reward_spec(self.reward)  # a malformed spec fails here
+        check_rl_options(self)
         super().__post_init__()
+
+
+RL_OPTION_NAMES = (
+    "reward", "shaping", "baseline", "baseline_momentum", "normalize_advantages",
+    "sample_temperature", "rl_weight", "ml_weight", "kl_coef", "rl_steps", "bc_steps",
+    "mixer_delta_start", "mixer_delta_increment", "mixer_delta_every", "seed",
+)  # fmt: skip
+
+
+def check_rl_options(options: Any) -> None:
+    """Validate the RL fields of ``options`` (an ``RLConfig`` or :func:`rl_options`)."""
+    if options.baseline not in BASELINES:
+        raise SeqilError(f"baseline must be one of {', '.join(BASELINES)}")
+    if options.shaping not in SHAPINGS:
+        raise SeqilError(f"shaping must be one of {', '.join(SHAPINGS)}")
+    if not 0.0 <= options.baseline_momentum < 1.0:
+        raise SeqilError(f"baseline_momentum must be in [0, 1), got {options.baseline_momentum}")
+    if options.sample_temperature <= 0:
+        raise SeqilError("sample_temperature must be > 0")
+    for name in ("rl_weight", "ml_weight", "kl_coef"):
+        if getattr(options, name) < 0:
+            raise SeqilError(f"{name} must be >= 0, got {getattr(options, name)}")
+    if options.rl_steps < 1 or options.bc_steps < 0:
+        raise SeqilError("rl_steps must be >= 1 and bc_steps >= 0")
+    if options.mixer_delta_start < 0 or options.mixer_delta_increment < 0:
+        raise SeqilError("mixer_delta_start and mixer_delta_increment must be >= 0")
+    if options.mixer_delta_every < 1:
+        raise SeqilError("mixer_delta_every must be >= 1")
+    parse_reward_spec(options.reward)  # a malformed spec fails here
+
+
+def rl_options(**options: Any) -> SimpleNamespace:
+    """The RL fields of ``RLConfig`` (its defaults, then ``options``), validated, without a
+    ``TrainingArguments`` (building one inside a running script resets accelerate's state)."""
+    fields_ = RLConfig.__dataclass_fields__
+    unknown = sorted(set(options) - set(RL_OPTION_NAMES))
+    if unknown:
+        raise SeqilError(f"unknown RL option(s) {', '.join(unknown)}; known: {RL_OPTION_NAMES}")
+    values = {name: fields_[name].default for name in RL_OPTION_NAMES}
+    values.update(options)
+    namespace = SimpleNamespace(**values)
+    check_rl_options(namespace)
+    return namespace
 
 
 # ---------------------------------------------------------------------- losses
@@ -221,7 +248,7 @@ class RLObjective:
         rl_config: the RL options.
     """
 
-    def __init__(self, prepared: Prepared, rl_config: RLConfig) -> None:
+    def __init__(self, prepared: Prepared, rl_config: RLConfig | SimpleNamespace) -> None:
         self.prepared = prepared
         self.rl = rl_config
         self.rewards = RewardSet(parse_reward_spec(rl_config.reward), oracle=prepared.oracle)
