@@ -45,9 +45,14 @@ def collect(
     from datasets import Dataset
     from tqdm.auto import tqdm
 
+    from seqil.algorithms.distributed import gather_rows, shard, world
+
+    # Under DDP each rank labels its own contiguous shard; the shards are gathered below.
+    rank, _ = world()
+    dataset = shard(dataset)
     model = prepared.model
     device = next(model.parameters()).device
-    generator = torch.Generator(device=device).manual_seed(seed)
+    generator = torch.Generator(device=device).manual_seed(seed + 7919 * rank)
     batch_size = prepared.config.per_device_eval_batch_size
     start_id = model.config.decoder_start_token_id
     start_id = prepared.pad_id if start_id is None else int(start_id)
@@ -97,4 +102,5 @@ def collect(
                 columns["cost_other"].append(labels.other_cost[i, :n].tolist())
                 columns["cost_eos"].append(labels.eos_cost[i, :n].tolist())
     # Back to dataset order, so a round's rows line up with its inputs.
-    return Dataset.from_dict({k: restore_order(batches, v) for k, v in columns.items()})
+    ordered = {k: restore_order(batches, v) for k, v in columns.items()}
+    return Dataset.from_dict(gather_rows(ordered))

@@ -25,6 +25,7 @@ from typing import Any
 
 from seqil.algorithms.collect import collect
 from seqil.algorithms.config import ImitationConfig
+from seqil.algorithms.distributed import barrier, is_main
 from seqil.algorithms.engine import (
     Prepared,
     check_not_clobbering,
@@ -105,7 +106,11 @@ def steps_per_round(config: DAggerConfig, train_size: int) -> int:
         return config.steps_per_round
     if config.max_steps and config.max_steps > 0:
         return max(1, math.ceil(config.max_steps / config.rounds))
-    batches = math.ceil(train_size / config.per_device_train_batch_size)
+    from seqil.algorithms.distributed import world
+
+    # The global batch: under DDP each of the ranks draws per_device_train_batch_size rows.
+    global_batch = config.per_device_train_batch_size * world()[1]
+    batches = math.ceil(train_size / global_batch)
     return max(1, math.ceil(config.num_train_epochs * batches / config.rounds))
 
 
@@ -152,9 +157,11 @@ def train_rounds(
 
     collector = collector or dagger_collector(config)
     check_not_clobbering(config)
-    store = RoundStore(config.output_dir)
+    # Under DDP rank 0 writes the rounds; the barriers keep the other ranks' reads after it.
+    store = RoundStore(config.output_dir, writer=is_main())
     prepared = prepare(config)
     manifest = store.open(config.algo, config.seed, prepared.task.oracle_name, config.resume)
+    barrier()
     budget = steps_per_round(config, len(prepared.train))
     in_memory = -1  # the round whose policy prepared.model holds (-1: the initial one)
     for i in range(config.rounds):
@@ -176,7 +183,9 @@ def train_rounds(
             store.save_data(i, data)
             record = RoundRecord(index=i, beta=beta, examples=len(data), collected=True)
             manifest = store.update(manifest, record)
+            barrier()
         aggregate = concatenate_datasets([store.load_data(j) for j in range(i + 1)])
+        check_same_aggregate(aggregate, i)
         args = copy.copy(config)
         args.seed = config.seed + i
         args.max_steps = budget
@@ -184,10 +193,35 @@ def train_rounds(
         trainer.train()
         store.save_model(i, prepared.model)
         manifest = store.update(manifest, replace(record, trained=True))
+        barrier()
         in_memory = i
     if in_memory != config.rounds - 1:
         prepared.model = load_model(str(store.model_dir(config.rounds - 1)))
     return prepared, budget * config.rounds
+
+
+def check_same_aggregate(aggregate: Any, round_index: int) -> str:
+    """Under DDP: a digest of the aggregate, checked equal on every rank (and logged)."""
+    import hashlib
+    import sys
+
+    from seqil.algorithms.distributed import gather_rows, world
+
+    rank, size = world()
+    digest = hashlib.blake2b(digest_size=8)
+    for row in aggregate.select_columns(["input_ids", "labels"]):
+        digest.update(repr((row["input_ids"], row["labels"])).encode())
+    value = digest.hexdigest()
+    if size > 1:
+        seen = gather_rows({"digest": [value]})["digest"]
+        print(
+            f"round {round_index}: rank {rank} aggregate of {len(aggregate)} rows, digest {value}",
+            file=sys.stderr,
+            flush=True,
+        )
+        if len(set(seen)) != 1:
+            raise SeqilError(f"round {round_index}: the ranks hold different aggregates {seen}")
+    return value
 
 
 def train(config: DAggerConfig) -> dict[str, Any]:

@@ -426,18 +426,50 @@ class ImitationTrainer(Seq2SeqTrainer):
         if "cost_ref" not in inputs:
             for key in cost_keys:
                 inputs.pop(key, None)
-            return super().compute_loss(model, inputs, return_outputs, num_items_in_batch)
+            if num_items_in_batch is None or not model.training:
+                return super().compute_loss(model, inputs, return_outputs, num_items_in_batch)
+            return self._token_sum_loss(model, inputs, return_outputs, num_items_in_batch)
         costs = [inputs.pop(key) for key in cost_keys]
         labels = inputs.pop("labels")
         decoder_input_ids = inputs.pop("decoder_input_ids", None)
         if decoder_input_ids is None:
-            decoder_input_ids = model.prepare_decoder_input_ids_from_labels(
-                labels=labels.clamp(min=0)
-            )
+            decoder_input_ids = self.accelerator.unwrap_model(
+                model
+            ).prepare_decoder_input_ids_from_labels(labels=labels.clamp(min=0))
         outputs = model(**inputs, decoder_input_ids=decoder_input_ids)
         loss = cost_sensitive_loss(
             outputs.logits, *costs, self.eos_id, self.soft_temperature, labels != IGNORE_INDEX
         )
+        return (loss, outputs) if return_outputs else loss
+
+    def _token_sum_loss(
+        self, model: torch.nn.Module, inputs: dict[str, Any], return_outputs: bool, count: Any
+    ):
+        """Cross-entropy summed over the batch's label tokens, divided by ``count`` — the
+        Trainer's ``num_items_in_batch``: the label tokens of every gradient-accumulation
+        micro-batch and, with ``average_tokens_across_devices``, of every rank.
+
+        The Trainer would pass ``count`` to the model, but T5 (transformers 5) accepts and
+        ignores it, so each rank would average its own tokens and then be scaled by the
+        number of processes. With the sum / global count here, DDP's gradient mean equals
+        one process on the global batch (tested), and gradient accumulation is exact.
+        """
+        labels = inputs.pop("labels")
+        if inputs.get("decoder_input_ids") is None:
+            inputs["decoder_input_ids"] = self.accelerator.unwrap_model(
+                model
+            ).prepare_decoder_input_ids_from_labels(labels=labels)
+        outputs = model(**inputs)
+        logits = outputs.logits
+        loss = torch.nn.functional.cross_entropy(
+            logits.float().reshape(-1, logits.shape[-1]),
+            labels.reshape(-1).to(logits.device),
+            ignore_index=IGNORE_INDEX,
+            reduction="sum",
+        )
+        loss = loss / torch.as_tensor(count, device=loss.device, dtype=loss.dtype)
+        if self.args.average_tokens_across_devices:
+            loss = loss * self.accelerator.num_processes  # undone by DDP's gradient mean
         return (loss, outputs) if return_outputs else loss
 
 
@@ -549,10 +581,14 @@ def finish_run(
     prepared: Prepared, train_steps: int, extra: dict[str, float] | None = None
 ) -> dict[str, float]:
     """Evaluate the trained policy, save the run folder, return the metrics."""
+    from seqil.algorithms.distributed import barrier, is_main
+
     metrics, records = evaluate_policy(prepared)
     metrics["train_steps"] = float(train_steps)
     metrics.update(extra or {})
-    save_run(prepared, prepared.config.output_dir, metrics, records)
+    if is_main():  # under DDP every rank evaluates the same policy; rank 0 saves
+        save_run(prepared, prepared.config.output_dir, metrics, records)
+    barrier()
     return metrics
 
 

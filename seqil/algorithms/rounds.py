@@ -82,11 +82,16 @@ class Manifest:
 
 
 class RoundStore:
-    """Reads and writes the rounds of one run folder."""
+    """Reads and writes the rounds of one run folder.
 
-    def __init__(self, run_dir: str | os.PathLike[str]) -> None:
+    ``writer=False`` (the non-zero ranks of a multi-process run) reads but never writes:
+    rank 0 writes, and the learner puts a barrier between its writes and the others' reads.
+    """
+
+    def __init__(self, run_dir: str | os.PathLike[str], writer: bool = True) -> None:
         self.root = Path(run_dir) / "rounds"
         self.manifest_path = self.root / "manifest.json"
+        self.writer = writer
 
     # ------------------------------------------------------------------ manifest
     def open(self, algo: str, seed: int, oracle: str, resume: bool) -> Manifest:
@@ -100,7 +105,7 @@ class RoundStore:
                     f"algo={algo} seed={seed} oracle={oracle}"
                 )
             return manifest
-        if self.root.exists():
+        if self.root.exists() and self.writer:
             shutil.rmtree(self.root)
         manifest = Manifest(algo=algo, seed=seed, oracle=oracle)
         self.write(manifest)
@@ -114,6 +119,8 @@ class RoundStore:
         return Manifest.from_json(payload, str(self.manifest_path))
 
     def write(self, manifest: Manifest) -> None:
+        if not self.writer:
+            return
         self.root.mkdir(parents=True, exist_ok=True)
         tmp = self.manifest_path.with_name("manifest.json.tmp")
         tmp.write_text(json.dumps(manifest.to_json(), indent=2) + "\n", encoding="utf-8")
@@ -137,6 +144,8 @@ class RoundStore:
         return self.root / f"round-{index:03d}"
 
     def save_data(self, index: int, dataset: Any) -> None:
+        if not self.writer:
+            return
         self._atomic_dir(self.round_dir(index) / "data", dataset.save_to_disk)
 
     def load_data(self, index: int) -> Any:
@@ -148,6 +157,8 @@ class RoundStore:
         return load_from_disk(str(path))
 
     def save_model(self, index: int, model: Any) -> None:
+        if not self.writer:
+            return
         self._atomic_dir(self.round_dir(index) / "model", model.save_pretrained)
 
     def model_dir(self, index: int) -> Path:

@@ -97,7 +97,7 @@ class MixInputs:
 
     def __call__(self, trainer: Any, model: torch.nn.Module, inputs: dict[str, Any]):
         labels = inputs["labels"]
-        gold = model.prepare_decoder_input_ids_from_labels(labels=labels)
+        gold = getattr(model, "module", model).prepare_decoder_input_ids_from_labels(labels=labels)
         eps = self.epsilon(trainer.state.global_step, trainer.state.max_steps)
         self.last_epsilon = eps
         with torch.no_grad():
