@@ -587,9 +587,32 @@ def finish_run(
     metrics["train_steps"] = float(train_steps)
     metrics.update(extra or {})
     if is_main():  # under DDP every rank evaluates the same policy; rank 0 saves
-        save_run(prepared, prepared.config.output_dir, metrics, records)
+        out = save_run(prepared, prepared.config.output_dir, metrics, records)
+        if getattr(prepared.config, "push_to_hub", False):
+            push_run(prepared.config, out)
     barrier()
     return metrics
+
+
+def push_run(config: Any, folder: Path) -> str:
+    """Upload a finished run folder (model, tokenizer, card, metrics) to the hub, with the
+    Trainer's own arguments: ``hub_model_id`` (default: the folder's name),
+    ``hub_token``, ``hub_private_repo``. Returns the repository id."""
+    from huggingface_hub import HfApi
+
+    repo_id = config.hub_model_id or Path(folder).name
+    api = HfApi(token=getattr(config, "hub_token", None))
+    try:
+        api.create_repo(repo_id, private=bool(config.hub_private_repo), exist_ok=True)
+        api.upload_folder(
+            repo_id=repo_id,
+            folder_path=str(folder),
+            commit_message=f"seqil: {config.algo} on {config.task}",
+            ignore_patterns=["rounds/*", "*.tmp"],
+        )
+    except Exception as error:  # noqa: BLE001 — any hub failure becomes one clear line
+        raise SeqilError(f"push to the hub as {repo_id!r} failed: {error}") from error
+    return repo_id
 
 
 @torch.no_grad()

@@ -208,3 +208,30 @@ def test_every_run_carries_a_model_card(tmp_path: Path) -> None:
     assert "seqil train --algo dagger --task ner --output-dir" in card  # the command
     saved = json.loads((out / "config.seqil.json").read_text())
     assert saved["command"].startswith("seqil train --algo dagger")
+
+
+def test_push_to_hub_uploads_the_run_with_its_card(tmp_path: Path, monkeypatch) -> None:
+    """Offline: the hub client is replaced; the Trainer's own hub arguments drive it."""
+    import huggingface_hub
+    from transformers import Trainer
+
+    calls = {}
+    monkeypatch.setattr(Trainer, "init_hf_repo", lambda self, token=None: None)
+    monkeypatch.setattr(
+        huggingface_hub.HfApi, "create_repo", lambda self, repo_id, **kw: calls.update(repo=repo_id)
+    )
+
+    def upload_folder(self, repo_id, folder_path, **kw):
+        calls.update(folder=folder_path, files=sorted(p.name for p in Path(folder_path).iterdir()))
+
+    monkeypatch.setattr(huggingface_hub.HfApi, "upload_folder", upload_folder)
+    out = tmp_path / "pushed"
+    _, train = get_algorithm("bc")
+    train(
+        _config("bc", "ner", out, "--max-steps", "2", "--push-to-hub", "true",
+                "--hub-model-id", "someone/seqil-ner-bc")
+    )  # fmt: skip
+    assert calls["repo"] == "someone/seqil-ner-bc" and calls["folder"] == str(out)
+    assert {"README.md", "metrics.json", "model.safetensors", "config.seqil.json"} <= set(
+        calls["files"]
+    )
