@@ -24,7 +24,8 @@ def _build_parser() -> argparse.ArgumentParser:
 
     train = sub.add_parser(
         "train",
-        help="train a policy with a learner (bc, dagger, scheduled_sampling, aggrevate)",
+        help="train a policy with a learner (bc, dagger, scheduled_sampling, aggrevate, "
+        "reinforce, scst, mixed, gnmt_mixed, mixer, bc_rl)",
         description="Train a policy. Any config field is an option (--learning-rate 3e-4, "
         "--rounds 6 …); see `seqil train --algo ALGO --help` for the learner's fields. "
         "Sources are applied in order: the learner's defaults, --config YAML, the command line.",
