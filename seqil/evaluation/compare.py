@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from seqil.errors import SeqilError
-from seqil.evaluation.report import decode_order, load_report, plot_curves
+from seqil.evaluation.report import _fmt, decode_order, load_report, plot_curves
 
 # (section, key, label) rows of the comparison table, in order.
 ROWS = (
@@ -25,14 +25,6 @@ ROWS = (
     ("degeneration", "length_ratio", "length ratio"),
     ("degeneration", "out_of_bag_rate", "out-of-bag rate"),
 )
-
-
-def _fmt(value: Any) -> str:
-    if value is None:
-        return "—"
-    if isinstance(value, float):
-        return f"{value:.4g}"
-    return str(value)
 
 
 def _names(paths: Sequence[str], names: Sequence[str] | None) -> list[str]:
