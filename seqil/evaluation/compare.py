@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 from seqil.errors import SeqilError
 from seqil.evaluation.report import _fmt, decode_order, load_report, plot_curves
