@@ -183,13 +183,13 @@ def _require_mixin(trainer: Any, what: str) -> None:
         )
 
 
-def _prepared(task: Any, tokenizer: Any, model: Any, args: Any, train: Any = None) -> Any:
+def _prepared(task: Any, tokenizer: Any, model: Any, args: Any) -> Any:
     """The engine's view of a user's own task, tokenizer, model and arguments."""
     from seqil.algorithms.engine import Prepared
 
     return Prepared(
         config=args, task=task, tokenizer=tokenizer, model=model, oracle=task.oracle(tokenizer),
-        train_raw=train, train=train, eval_raw=None, eval=None,
+        train_raw=None, train=None, eval_raw=None, eval=None,
     )  # fmt: skip
 
 

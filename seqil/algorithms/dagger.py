@@ -208,6 +208,8 @@ def check_same_aggregate(aggregate: Any, round_index: int) -> str:
     from seqil.algorithms.distributed import gather_rows, world
 
     rank, size = world()
+    if size == 1:
+        return ""  # one process: nothing to compare, no pass over the aggregate
     digest = hashlib.blake2b(digest_size=8)
     for row in aggregate.select_columns(["input_ids", "labels"]):
         digest.update(repr((row["input_ids"], row["labels"])).encode())

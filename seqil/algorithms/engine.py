@@ -84,6 +84,39 @@ class TaskActions:
         return self.task.candidate_mask(source.cpu(), prefix.cpu(), candidates, self.tokenizer)
 
 
+def state_masks(
+    actions: Any, input_ids: torch.Tensor, prefixes: torch.Tensor, steps: int, vocab: int
+) -> torch.Tensor:
+    """[B, steps, vocab] bool: the task's allowed actions at every state t = prefixes[:, :t].
+
+    The one per-state mask of teacher-forced passes (evaluation, RL log-probabilities):
+    from the task's fixed candidate set when it has one, else from its full mask.
+    """
+    from seqil.algorithms.rollin import CandidateActions
+
+    source, prefixes = input_ids.cpu(), prefixes.cpu()
+    candidates = actions.candidates(source) if isinstance(actions, CandidateActions) else None
+    rows = []
+    for t in range(steps):
+        if candidates is not None:
+            ok = actions.candidate_mask(source, prefixes[:, :t], candidates)
+            full = torch.zeros(source.shape[0], vocab, dtype=torch.bool)
+            full.scatter_(1, candidates, ok)  # repeats are pad, never allowed
+            rows.append(full)
+        else:
+            rows.append(actions(source, prefixes[:, :t])[:, :vocab])
+    return torch.stack(rows, dim=1)
+
+
+def masked_argmax(
+    actions: Any, input_ids: torch.Tensor, prefixes: torch.Tensor, logits: torch.Tensor
+) -> torch.Tensor:
+    """[B, T] the allowed action with the highest score at each state t = prefixes[:, :t]."""
+    _, steps, vocab = logits.shape
+    allowed = state_masks(actions, input_ids, prefixes, steps, vocab).to(logits.device)
+    return logits.masked_fill(~allowed, float("-inf")).argmax(-1)
+
+
 def prepare(config: ImitationConfig, *, model_dir: str | None = None) -> Prepared:
     """Build task, tokenizer, policy and encoded splits from ``config``.
 
@@ -654,10 +687,7 @@ def token_errors(
             .logits.float()
             .cpu()
         )
-        for t in range(logits.shape[1]):
-            allowed = mask(input_ids, references[:, :t])
-            logits[:, t] = logits[:, t].masked_fill(~allowed[:, : logits.shape[-1]], float("-inf"))
-        tf_actions = logits.argmax(-1)
+        tf_actions = masked_argmax(mask, input_ids, references, logits)
         tf_labels = prepared.oracle.label(references, ref_lengths, references, ref_lengths)
         states = tf_labels.num_states
         actions = torch.full((batch, states), pad, dtype=torch.long)

@@ -35,7 +35,6 @@ import torch
 
 from seqil.algorithms.config import ImitationConfig
 from seqil.algorithms.engine import (
-    IGNORE_INDEX,
     Collator,
     ImitationTrainer,
     Prepared,
@@ -43,10 +42,11 @@ from seqil.algorithms.engine import (
     finish_run,
     pad_batch,
     prepare,
+    state_masks,
     strip_reference,
 )
 from seqil.algorithms.rewards import RewardSet, parse_reward_spec
-from seqil.algorithms.rollin import CandidateActions, roll_in
+from seqil.algorithms.rollin import roll_in
 from seqil.errors import SeqilError
 
 BASELINES = ("moving_average", "greedy", "batch_mean", "none")
@@ -483,27 +483,12 @@ class RLObjective:
         self.stats["greedy_reward"].append(sum(greedy_total) / batch)
         return torch.tensor(greedy_total, device=rewards.device)[:, None]
 
-    def _allowed(self, input_ids: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor | None:
-        """[B, T, V] the task mask at every state of the samples (None: nothing masked)."""
+    def _allowed(self, input_ids: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+        """[B, T, V] the task mask at every state of the samples (positions past a sample's
+        end allow only EOS: harmless, they carry no loss)."""
         vocab = self.prepared.model.config.vocab_size
-        steps = tokens.shape[1]
-        source, prefix = input_ids.cpu(), tokens.cpu()
-        rows = []
-        candidates = None
-        if isinstance(self.actions, CandidateActions):
-            candidates = self.actions.candidates(source)
-        for t in range(steps):
-            if candidates is not None:
-                ok = self.actions.candidate_mask(source, prefix[:, :t], candidates)
-                full = torch.zeros(source.shape[0], vocab, dtype=torch.bool)
-                full.scatter_(1, candidates, ok)  # duplicates are pad, never allowed
-                rows.append(full)
-            else:
-                rows.append(self.actions(source, prefix[:, :t])[:, :vocab])
-        allowed = torch.stack(rows, dim=1).to(input_ids.device)
-        # A state past the sample's end allows only what the mask says (EOS): harmless, as
-        # those positions carry no loss; every allowed row keeps at least one action.
-        return allowed
+        masks = state_masks(self.actions, input_ids, tokens, tokens.shape[1], vocab)
+        return masks.to(input_ids.device)
 
     def _teacher_forcing_loss(self, model, input_ids, attention, labels) -> torch.Tensor:
         out = model(input_ids=input_ids, attention_mask=attention, labels=labels)
@@ -575,7 +560,6 @@ def train_rl(config: RLConfig) -> dict[str, Any]:
 
 __all__ = [
     "BASELINES",
-    "IGNORE_INDEX",
     "RLConfig",
     "RLObjective",
     "RLTrainer",

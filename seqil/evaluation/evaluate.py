@@ -19,7 +19,7 @@ One pass over the split in batches of similar target length:
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -58,7 +58,6 @@ class ExposureResult:
     sources: list[list[int]]
     tf_kl: np.ndarray | None = None
     fr_kl: np.ndarray | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def evaluate_exposure(
@@ -90,6 +89,7 @@ def evaluate_exposure(
     from seqil.algorithms.engine import (
         TaskActions,
         length_batches,
+        masked_argmax,
         pad_batch,
         restore_order,
         strip_reference,
@@ -248,28 +248,6 @@ def evaluate_exposure(
     return result
 
 
-def masked_argmax(
-    actions: Any, input_ids: torch.Tensor, prefixes: torch.Tensor, logits: torch.Tensor
-) -> torch.Tensor:
-    """[B, T] the allowed action with the highest score at each state t = prefixes[:, :t].
-
-    Uses the task's fixed candidate set when it has one (no [B, V] mask per state).
-    """
-    batch, steps, vocab = logits.shape
-    out = torch.empty(batch, steps, dtype=torch.long)
-    candidates = actions.candidates(input_ids)
-    for t in range(steps):
-        prefix = prefixes[:, :t]
-        if candidates is not None:
-            ok = actions.candidate_mask(input_ids, prefix, candidates)
-            scores = logits[:, t].gather(1, candidates).masked_fill(~ok, float("-inf"))
-            out[:, t] = candidates.gather(1, scores.argmax(-1, keepdim=True))[:, 0]
-        else:
-            allowed = actions(input_ids, prefix)[:, :vocab]
-            out[:, t] = logits[:, t].masked_fill(~allowed, float("-inf")).argmax(-1)
-    return out
-
-
 def state_kl(
     actions: Any,
     input_ids: torch.Tensor,
@@ -279,16 +257,15 @@ def state_kl(
 ) -> torch.Tensor:
     """[B, T] KL(teacher ‖ policy) at each state, both restricted to the allowed actions
     (the distributions the two would act from)."""
-    batch, steps, vocab = policy_logits.shape
-    out = torch.zeros(batch, steps)
-    for t in range(steps):
-        allowed = actions(input_ids, prefixes[:, :t])[:, :vocab]
-        log_q = torch.log_softmax(policy_logits[:, t].masked_fill(~allowed, float("-inf")), -1)
-        log_p = torch.log_softmax(teacher_logits[:, t].masked_fill(~allowed, float("-inf")), -1)
-        p = log_p.exp()
-        terms = torch.where(allowed & (p > 0), p * (log_p - log_q), torch.zeros_like(p))
-        out[:, t] = terms.sum(-1).clamp(min=0.0)
-    return out
+    from seqil.algorithms.engine import state_masks
+
+    _, steps, vocab = policy_logits.shape
+    allowed = state_masks(actions, input_ids, prefixes, steps, vocab)
+    log_q = torch.log_softmax(policy_logits.masked_fill(~allowed, float("-inf")), -1)
+    log_p = torch.log_softmax(teacher_logits.masked_fill(~allowed, float("-inf")), -1)
+    p = log_p.exp()
+    terms = torch.where(allowed & (p > 0), p * (log_p - log_q), torch.zeros_like(p))
+    return terms.sum(-1).clamp(min=0.0)
 
 
 def _fit(actions: torch.Tensor, states: int, pad: int) -> torch.Tensor:
