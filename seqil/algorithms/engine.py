@@ -111,10 +111,26 @@ def state_masks(
 def masked_argmax(
     actions: Any, input_ids: torch.Tensor, prefixes: torch.Tensor, logits: torch.Tensor
 ) -> torch.Tensor:
-    """[B, T] the allowed action with the highest score at each state t = prefixes[:, :t]."""
-    _, steps, vocab = logits.shape
-    allowed = state_masks(actions, input_ids, prefixes, steps, vocab).to(logits.device)
-    return logits.masked_fill(~allowed, float("-inf")).argmax(-1)
+    """[B, T] the allowed action with the highest score at each state t = prefixes[:, :t].
+
+    With a fixed candidate set only the [B, W] candidate scores are compared (no [B, V]
+    mask per state: a third of an evaluation's time otherwise); else via ``state_masks``.
+    """
+    from seqil.algorithms.rollin import CandidateActions
+
+    batch, steps, vocab = logits.shape
+    source, prefixes = input_ids.cpu(), prefixes.cpu()
+    candidates = actions.candidates(source) if isinstance(actions, CandidateActions) else None
+    if candidates is None:
+        allowed = state_masks(actions, input_ids, prefixes, steps, vocab).to(logits.device)
+        return logits.masked_fill(~allowed, float("-inf")).argmax(-1)
+    candidates = candidates.to(logits.device)
+    out = torch.empty(batch, steps, dtype=torch.long, device=logits.device)
+    for t in range(steps):
+        ok = actions.candidate_mask(source, prefixes[:, :t], candidates.cpu()).to(logits.device)
+        scores = logits[:, t].gather(1, candidates).masked_fill(~ok, float("-inf"))
+        out[:, t] = candidates.gather(1, scores.argmax(-1, keepdim=True))[:, 0]
+    return out
 
 
 def prepare(config: ImitationConfig, *, model_dir: str | None = None) -> Prepared:
