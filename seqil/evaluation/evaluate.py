@@ -199,7 +199,10 @@ def evaluate_exposure(
     outputs = [e["output"] for e in per_example]
     references = [e["reference"] for e in per_example]
     sources = [e["source"] for e in per_example]
-    metrics = {"greedy": _task_metrics(task, tokenizer, raw, outputs, references, oracle)}
+    greedy_losses = [e["loss"] for e in per_example]  # Q*(s_|ŷ|, EOS), already labelled
+    metrics = {
+        "greedy": _task_metrics(task, tokenizer, raw, outputs, references, oracle, greedy_losses)
+    }
     for width, rows_out in beam_outputs.items():
         metrics[f"beam_{width}"] = _task_metrics(
             task, tokenizer, raw, restore_order(batches, rows_out), references, oracle
@@ -293,12 +296,14 @@ def _task_metrics(
     outputs: Sequence[Sequence[int]],
     references: Sequence[Sequence[int]],
     oracle: Any,
+    losses: Sequence[float] | None = None,
 ) -> dict[str, float]:
     predictions = [task.decode(o, tokenizer) for o in outputs]
     metrics = dict(task.compute_metrics(predictions, [list(r) for r in raw["references"]]))
     for name, values in task.token_scores(outputs, references).items():
         metrics[name] = float(np.mean(values))
-    pairs = zip(outputs, references, strict=True)
-    losses = [float(oracle.loss(list(o), list(r))) for o, r in pairs]
+    if losses is None:
+        pairs = zip(outputs, references, strict=True)
+        losses = [float(oracle.loss(list(o), list(r))) for o, r in pairs]
     metrics["oracle_loss"] = float(np.mean(losses))
     return metrics
