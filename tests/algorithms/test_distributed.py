@@ -51,9 +51,10 @@ def test_two_processes_equal_one(tmp_path: Path) -> None:
     )  # fmt: skip
     assert one.returncode == 0, one.stderr[-3000:]
 
-    # Both ranks report the same aggregate in every round.
+    # Both ranks report the same aggregate in every round (the digest is fixed-width: the
+    # two ranks' stderr lines can interleave without a newline between them).
     digests = re.findall(
-        r"round (\d+): rank (\d+) aggregate of (\d+) rows, digest (\w+)", two.stderr
+        r"round (\d+): rank (\d+) aggregate of (\d+) rows, digest ([0-9a-f]{16})", two.stderr
     )
     by_round: dict[str, set[str]] = {}
     for round_index, _, _, digest in digests:
