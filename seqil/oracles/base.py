@@ -110,6 +110,11 @@ class OracleLabels:
         valid: BoolTensor[B, T+1], t ≤ prefix_lengths[b] and no EOS in prefix[b, :t].
             Invalid states hold cost 0 (finite, so masked losses stay finite).
         eos_id: the EOS token id.
+        stop_on_tie: whether :meth:`targets` picks EOS when stopping ties the best
+            continuation. :meth:`Oracle.label` sets it to the oracle's ``exact``: for an exact
+            oracle a tie means continuing cannot do better, so stopping is the shorter of
+            equally good outputs; an approximate oracle's Q̃(s, a) only bounds Q* from above
+            while Q̃(s, EOS) is exact, so on a tie continuing is at least as good.
 
     Costs are float64 (see :data:`COST_DTYPE`); convert for training as needed.
     """
@@ -120,6 +125,7 @@ class OracleLabels:
     eos_cost: torch.Tensor
     valid: torch.Tensor
     eos_id: int
+    stop_on_tie: bool = True
 
     def __post_init__(self) -> None:
         if self.ref_tokens.dim() != 2 or self.ref_tokens.dtype != torch.long:
@@ -150,6 +156,8 @@ class OracleLabels:
         if self.valid.dtype != torch.bool:
             raise SeqilError(f"valid must be a BoolTensor, got {self.valid.dtype}")
         _check_token_id(self.eos_id, "eos_id")
+        if not isinstance(self.stop_on_tie, bool):
+            raise SeqilError(f"stop_on_tie must be a bool, got {self.stop_on_tie!r}")
 
     @property
     def batch_size(self) -> int:
@@ -201,9 +209,16 @@ class OracleLabels:
     def targets(self, ignore_index: int = -100, atol: float = DEFAULT_ATOL) -> torch.Tensor:
         """A deterministic hard label per state: LongTensor[B, T+1].
 
-        The optimal reference token with the earliest reference position; else EOS if EOS is
-        optimal; else ``ignore_index`` (only a token outside the reference is optimal), and
-        ``ignore_index`` at invalid states.
+        With ``stop_on_tie`` (exact oracles): EOS if EOS is optimal; else the optimal
+        reference token with the earliest reference position. Without it (approximate
+        oracles) the optimal reference token comes first and EOS second. Else
+        ``ignore_index`` (only a token outside the reference is optimal), and ``ignore_index``
+        at invalid states.
+
+        Ties towards stopping matter for ROUGE-L: e.g. prefix [5, 2, 3] against y* = [1, 2, 3]
+        scores F = 2/3 stopping now and 2/3 after appending all of y*, and a label that
+        always continues on such ties biases DAgger's outputs to be long (issue 10).
+        Hamming and Kendall-τ never tie EOS with a token (their optimum is unique).
         """
         best = self.min_cost()
         ref_optimal = self.ref_costs <= best.unsqueeze(-1) + atol
@@ -220,6 +235,8 @@ class OracleLabels:
             torch.full_like(ref_choice, ignore_index),
         )
         out = torch.where(ref_optimal.any(-1), ref_choice, fallback)
+        if self.stop_on_tie:
+            out = torch.where(self.eos_cost <= best + atol, self.eos_id, out)
         return out.masked_fill(~self.valid, ignore_index)
 
     def cost_of(self, actions: torch.Tensor) -> torch.Tensor:
@@ -543,6 +560,7 @@ class Oracle(ABC):
             eos_cost=eos_cost.to(COST_DTYPE).masked_fill(invalid, 0.0),
             valid=batch.valid,
             eos_id=self.eos_id,
+            stop_on_tie=self.exact,
         )
 
     def expert_cursor(

@@ -143,7 +143,8 @@ def test_dense_optimal_mask_targets_cost_of() -> None:
     assert dense.shape == (1, 3, 6)
     assert dense[0, 2].tolist() == [1.0, 2.0, 1.0, 1.0, 2.0, 2.0]
     assert labels.optimal_mask(6)[0, 2].tolist() == [True, False, True, True, False, False]
-    assert labels.targets().tolist() == [[1, 2, 2]]  # earliest optimal reference position
+    # State 1: earliest optimal reference position; state 2: the tie includes EOS, so stop.
+    assert labels.targets().tolist() == [[1, 2, 0]]
     assert labels.min_cost().tolist() == [[0.0, 0.0, 1.0]]
     actions = torch.tensor([[1, 5, 0]])
     # State 1 = [1]: D = [1, 0, 1, 2], m_t = 0, so the outsider 5 costs m_t + 1 = 1.

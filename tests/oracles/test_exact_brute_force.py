@@ -165,9 +165,11 @@ def test_label_equals_brute_force(name: str, options: tuple, rows: list, pad: in
             assert dense[b, t].tolist() == pytest.approx(row, abs=ATOL)
             best = min(row)
             assert mask[b, t].tolist() == [v <= best + ATOL for v in row]
-            expected_target = next(
-                (y for y in reference if q[y] <= best + ATOL),
-                eos if q[eos] <= best + ATOL else -100,
+            # Exact oracles break ties towards stopping, then the earliest reference position.
+            expected_target = (
+                eos
+                if q[eos] <= best + ATOL
+                else next((y for y in reference if q[y] <= best + ATOL), -100)
             )
             assert targets[b, t] == expected_target
 
