@@ -50,12 +50,29 @@ SHOWN = {
 ERRORS = ("tf_error", "fr_error", "error_gap")
 
 
+def parse_variants(text: str) -> dict[str, tuple[str, list[str]]]:
+    """``"dagger_k1=dagger:--round-epochs 1;aggrevate_k1=aggrevate:--round-epochs 1"`` ->
+    {row name: (learner, its extra options)}: a learner run with other options, as its own row."""
+    out: dict[str, tuple[str, list[str]]] = {}
+    for part in filter(None, (p.strip() for p in text.split(";"))):
+        name, sep, rest = part.partition("=")
+        algo, _, options = rest.partition(":")
+        if not sep or not name.strip() or not algo.strip():
+            raise SystemExit(f"--variants: expected NAME=ALGO:OPTIONS, got {part!r}")
+        out[name.strip()] = (algo.strip(), shlex.split(options))
+    return out
+
+
 def run_one(
     args: argparse.Namespace, algo: str, seed: int, extra: Sequence[str], name: str | None = None
 ) -> Path:
     out = Path(args.out) / (name or f"{algo}-seed{seed}")
     if (out / "metrics.json").exists():
         return out
+    label = algo
+    if name is None and algo in args.variants:
+        algo, options = args.variants[algo]
+        extra = [*extra, *options]
     config = Path(args.configs or f"tasks/{args.task}/configs") / f"{algo}.yaml"
     cmd = [
         sys.executable, "-m", "seqil.cli.main", "train", "--algo", algo,
@@ -76,9 +93,9 @@ def run_one(
         result = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=False)
     if result.returncode != 0:
         raise SystemExit(
-            f"{algo} seed {seed} failed (exit {result.returncode}); see {out}/train.log"
+            f"{label} seed {seed} failed (exit {result.returncode}); see {out}/train.log"
         )
-    print(f"  {algo:<19} seed {seed}: {time.time() - started:7.1f} s", flush=True)
+    print(f"  {label:<19} seed {seed}: {time.time() - started:7.1f} s", flush=True)
     return out
 
 
@@ -141,6 +158,87 @@ def mean_std(values: Sequence[float]) -> str:
     return f"{statistics.mean(values):.4g} ± {statistics.stdev(values):.2g}"
 
 
+def iqm(values: Sequence[float]) -> float:
+    """Interquartile mean over seeds (Agarwal et al. 2021): the mean of the middle 50 %."""
+    from scipy.stats import trim_mean
+
+    return float(trim_mean(np.asarray(values, dtype=float), 0.25))
+
+
+def t_interval(values: Sequence[float]) -> tuple[float, float]:
+    """Two-sided 95 % t interval of the mean over seeds."""
+    from scipy import stats
+
+    values = np.asarray(values, dtype=float)
+    if len(values) < 2:
+        return float(values[0]), float(values[0])
+    half = stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / np.sqrt(len(values))
+    return float(values.mean() - half), float(values.mean() + half)
+
+
+def _run_task(run: Path):
+    """(task, tokenizer, encoded test split, raw test split) of a finished run."""
+    from transformers import AutoTokenizer
+
+    from seqil.tasks import get_task
+
+    config = json.loads((run / "config.seqil.json").read_text(encoding="utf-8"))
+    options = config.get("task_options") or {}
+    options = json.loads(options) if isinstance(options, str) else dict(options)
+    if config["task"] == "descramble":
+        options.setdefault("bag_constrained", config.get("bag_constrained", True))
+    task = get_task(config["task"], **options)
+    data = config.get("data")
+    parts = [x for x in str(data).split(",") if x] if data else None
+    source = (parts if len(parts) > 1 else parts[0]) if parts else config.get("dataset")
+    raw = task.load(source, split="test")
+    raw = raw.select(range(min(config.get("max_eval_examples") or len(raw), len(raw))))
+    tokenizer = AutoTokenizer.from_pretrained(str(run / "tokenizer"))
+    return task, tokenizer, task.encode(raw, tokenizer), raw
+
+
+def trivial_baselines(task_name: str, run: Path, seed: int = 0) -> dict[str, float]:
+    """The primary test metric of policies that learn nothing, on the runs' own test split:
+    NER: every token ``O`` (the majority tag); descrambling: a uniformly random order of the
+    bag and the source order copied; summarisation: the source's first k words (lead-k, k =
+    the mean reference length of the training split, so the test split chooses nothing)."""
+    task, tokenizer, encoded, raw = _run_task(run)
+    if task_name == "ner":
+        records = [
+            {"prediction": " ".join("O" for _ in r.split()), "references": [r]}
+            for r in (refs[0] for refs in raw["references"])
+        ]
+        return {"all-O (majority tag)": corpus_value("ner", per_example_scores("ner", records))}
+    if task_name == "descramble":
+        from seqil.algorithms.engine import strip_reference
+
+        eos, pad = tokenizer.eos_token_id, tokenizer.pad_token_id
+        refs = [strip_reference(x, eos, pad) for x in encoded["labels"]]
+        sources = [strip_reference(x, eos, pad) for x in encoded["input_ids"]]
+        rng = np.random.default_rng(seed)
+        shuffled = [list(rng.permutation(r)) for r in refs]
+        random_tau = task.token_scores(shuffled, refs)["token_kendall_tau"]
+        copy_tau = task.token_scores(sources, refs)["token_kendall_tau"]
+        return {"random order of the bag": float(np.mean(random_tau)),
+                "source order copied": float(np.mean(copy_tau))}  # fmt: skip
+    if task_name == "summarize":
+        from seqil.metrics import get_metric
+
+        config = json.loads((run / "config.seqil.json").read_text(encoding="utf-8"))
+        data = config.get("data")
+        parts = [x for x in str(data).split(",") if x] if data else None
+        source = (parts if len(parts) > 1 else parts[0]) if parts else config.get("dataset")
+        train_refs = task.load(source, split="train")["references"]
+        k = round(float(np.mean([len(r[0].split()) for r in train_refs])))
+        metric = get_metric(PRIMARY["summarize"])
+        scores = [
+            metric.score(" ".join(src.split()[:k]), list(refs))
+            for src, refs in zip(raw["source"], raw["references"], strict=True)
+        ]
+        return {f"lead-{k} (first {k} source words)": float(np.mean(scores))}
+    return {}
+
+
 def report(args: argparse.Namespace, seeds: list[int], algos: list[str]) -> str:
     task = args.task
     metrics = {
@@ -154,14 +252,36 @@ def report(args: argparse.Namespace, seeds: list[int], algos: list[str]) -> str:
             path = Path(args.out) / f"{a}-seed{s}" / "predictions.jsonl"
             records = [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines()]
             scores[a, s] = per_example_scores(task, records)
+    primary = PRIMARY[task]
+    n = len(next(iter(scores.values())))
+    out = [
+        f"{task}: {len(seeds)} seeds ({', '.join(map(str, seeds))}), {n} test examples, "
+        f"{args.bootstrap} bootstrap resamples.",
+        "",
+    ]
+    if "bc" in algos:
+        # First: has BC learnt the task, and is its exposure gap real?
+        bc_scores = [corpus_value(task, scores["bc", s]) for s in seeds]
+        out += ["Has behaviour cloning learnt the task? (test, " + primary + ")", "",
+                "| policy | " + primary + " |", "|---|---|",
+                f"| BC (mean ± std over seeds) | {mean_std(bc_scores)} |"]  # fmt: skip
+        baseline_run = Path(args.out) / f"bc-seed{seeds[0]}"
+        for name, value in trivial_baselines(task, baseline_run).items():
+            out.append(f"| {name} | {value:.4g} |")
+        gaps = [metrics["bc", s]["error_gap"] for s in seeds]
+        low, high = t_interval(gaps)
+        verdict = "beyond noise" if low > 0 else "NOT beyond noise"
+        out += ["", f"BC's exposure gap (FR − TF error): {mean_std(gaps)}, 95 % t interval over "
+                f"seeds [{low:+.4f}, {high:+.4f}] — {verdict}.", ""]  # fmt: skip
     shown = SHOWN[task]
     lines = [
-        f"| learner | {' | '.join(shown)} | TF error | FR error | gap (FR − TF) | steps | "
-        f"Δ{PRIMARY[task]} vs BC [95 % CI] |",
-        "|---" * (len(shown) + 6) + "|",
+        f"| learner | {' | '.join(shown)} | IQM {primary} | TF error | FR error | gap (FR − TF)"
+        f" | steps | Δ{primary} vs BC [95 % CI] |",
+        "|---" * (len(shown) + 7) + "|",
     ]
     for a in algos:
         cells = [mean_std([metrics[a, s][k] for s in seeds]) for k in shown]
+        cells.append(f"{iqm([corpus_value(task, scores[a, s]) for s in seeds]):.4g}")
         cells += [mean_std([metrics[a, s][k] for s in seeds]) for k in ERRORS]
         cells.append(f"{statistics.mean(metrics[a, s]['train_steps'] for s in seeds):.0f}")
         if a == "bc" or "bc" not in algos:
@@ -176,12 +296,7 @@ def report(args: argparse.Namespace, seeds: list[int], algos: list[str]) -> str:
             )
             cells.append(f"{point:+.4f} [{low:+.4f}, {high:+.4f}]")
         lines.append(f"| {a} | " + " | ".join(cells) + " |")
-    n = len(next(iter(scores.values())))
-    header = (
-        f"{task}: {len(seeds)} seeds ({', '.join(map(str, seeds))}), {n} test examples, "
-        f"{args.bootstrap} bootstrap resamples.\n"
-    )
-    return header + "\n" + "\n".join(lines) + "\n"
+    return "\n".join(out + lines) + "\n"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -204,8 +319,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         "run from it (RL from an MLE model); the unknown options go to the second stage",
     )
     parser.add_argument("--init-args", default="", help="options of the first stage, one string")
+    parser.add_argument(
+        "--variants",
+        default="",
+        help="extra rows NAME=ALGO:OPTIONS separated by ';' (e.g. "
+        "'dagger_k1=dagger:--round-epochs 1'); name them in --algos",
+    )
     args, extra = parser.parse_known_args(argv)
     args.out = args.out or f"runs/quality-{args.task}"
+    args.variants = parse_variants(args.variants)
     seeds = [int(s) for s in args.seeds.split(",")]
     algos = [a.strip() for a in args.algos.split(",")]
     if not args.report_only:

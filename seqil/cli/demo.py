@@ -105,17 +105,33 @@ def run_demo(tasks: list[str], episodes: int = 100, split: str = "validation", s
     return results
 
 
-DEMO_SHOWN = ("kendall_tau", "bleu", "exact_match", "oracle_loss", "tf_error", "fr_error")
+# Every figure here is judged against a reference point a newcomer can read: token Kendall τ
+# is 0 for a random order of the bag and 1 for the reference (the text-level τ also charges
+# every <unk> and every word cut by truncation, which no ordering can fix).
+DEMO_SHOWN = ("token_kendall_tau", "bleu", "exact_match", "tf_error", "fr_error", "error_gap")
 
 
 def run_training_demo(
-    epochs: float = 40.0, seed: int = 0, output_dir: str = "runs/demo", threads: int | None = None
+    epochs: float = 40.0,
+    seed: int = 0,
+    output_dir: str = "runs/demo",
+    threads: int | None = None,
+    eval_examples: int = 1000,
 ) -> dict[str, dict[str, float]]:
-    """Train BC and DAgger on the default descrambling data and print the comparison."""
+    """Train BC and DAgger on the default descrambling data, evaluate both for exposure bias
+    (``seqil evaluate`` on the validation split) and print the comparison.
+
+    Writes ``<output_dir>/bc`` and ``<output_dir>/dagger`` (run folders),
+    ``<output_dir>/eval/<algo>`` (each exposure-bias report) and ``<output_dir>/eval``
+    (``compare.md`` and ``fr_error_curves.png``: both policies' free-running error curves).
+    """
     import time
+    from pathlib import Path
 
     from seqil.algorithms import get_algorithm
     from seqil.algorithms.config import parse_config
+    from seqil.evaluation import run_evaluation
+    from seqil.evaluation.compare import compare_reports
 
     if threads:
         import torch
@@ -123,11 +139,12 @@ def run_training_demo(
         torch.set_num_threads(threads)
     common = [
         "--task", "descramble", "--seed", str(seed), "--num-train-epochs", str(epochs),
-        "--learning-rate", "0.003", "--max-eval-examples", "1000", "--disable-tqdm", "true",
-        "--logging-steps", "100000", "--overwrite-output-dir", "true",
+        "--learning-rate", "0.003", "--max-eval-examples", str(eval_examples),
+        "--disable-tqdm", "true", "--logging-steps", "100000", "--overwrite-output-dir", "true",
     ]  # fmt: skip
     per_algo = {"bc": [], "dagger": ["--rounds", "4", "--beta-p", "0.5"]}
     results: dict[str, dict[str, float]] = {}
+    reports: list[str] = []
     for algo, extra in per_algo.items():
         config_class, train = get_algorithm(algo)
         out = f"{output_dir}/{algo}"
@@ -136,15 +153,32 @@ def run_training_demo(
         print(f"training {algo} ({epochs:g} epochs' worth of steps) -> {out}", flush=True)
         results[algo] = train(config)
         results[algo]["seconds"] = time.time() - started
+        report_dir = f"{output_dir}/eval/{algo}"
+        run_evaluation(
+            out,
+            split="validation",
+            max_examples=eval_examples,
+            output=report_dir,
+            progress=False,
+        )
+        reports.append(report_dir)
+    compare_reports(reports, names=list(per_algo), output=f"{output_dir}/eval")
     print("\nBC vs DAgger on word descrambling (embedded default data, validation split):")
-    header = f"  {'learner':<8}" + "".join(f"{k:>14}" for k in (*DEMO_SHOWN, "seconds"))
+    header = f"  {'learner':<8}" + "".join(f"{k:>18}" for k in (*DEMO_SHOWN, "seconds"))
     print(header)
     for algo, metrics in results.items():
-        cells = "".join(f"{metrics[k]:>14.4f}" for k in DEMO_SHOWN)
-        print(f"  {algo:<8}{cells}{metrics['seconds']:>14.1f}")
+        cells = "".join(f"{metrics[k]:>18.4f}" for k in DEMO_SHOWN)
+        print(f"  {algo:<8}{cells}{metrics['seconds']:>18.1f}")
     print(
-        "\nkendall_tau and bleu: higher is better; oracle_loss (Kendall-tau distance to the "
-        "reference), tf_error / fr_error (per-token disagreement with the oracle on reference "
-        "/ own prefixes): lower is better."
+        "\ntoken_kendall_tau: order agreement with the reference, 0 for a random order of "
+        "the words, 1 for the reference; bleu, exact_match: higher is better. tf_error / "
+        "fr_error: the share of actions outside the oracle's optimal set on reference "
+        "prefixes (teacher forced) and on the policy's own (free running); error_gap = FR − TF "
+        "is the exposure bias."
+    )
+    where = Path(output_dir) / "eval"
+    print(
+        f"exposure-bias reports: {where}/bc/report.md, {where}/dagger/report.md; "
+        f"comparison: {where}/compare.md; figure: {where}/fr_error_curves.png"
     )
     return results

@@ -88,11 +88,15 @@ def _build_parser() -> argparse.ArgumentParser:
         help="train BC and DAgger on the embedded descrambling data and compare them",
         description="The main job: behaviour cloning and DAgger trained on the embedded "
         "descrambling data (real English from CPython's documentation) at equal gradient "
-        "steps; prints their dev metrics and teacher-forced / free-running errors.",
+        "steps; prints their dev metrics (token Kendall tau: 0 for a random order, 1 for the "
+        "reference), their teacher-forced / free-running errors and gap, and writes both "
+        "exposure-bias reports with a comparison figure under OUTPUT_DIR/eval.",
     )
     demo.add_argument("--epochs", type=float, default=40.0, help="BC epochs (= step budget)")
     demo.add_argument("--seed", type=int, default=0, help="random seed")
-    demo.add_argument("--output-dir", default="runs/demo", help="where the two runs go")
+    demo.add_argument(
+        "--output-dir", default="runs/demo", help="where the runs and their reports go"
+    )
     demo.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     demo.set_defaults(func=_cmd_demo)
 
