@@ -57,7 +57,7 @@ def build_parser(task: str) -> argparse.ArgumentParser:
     return parser
 
 
-DEFAULT_REWARD = {"ner": "span_f1", "descramble": "neg_oracle_loss", "summarize": "rougeL"}
+DEFAULT_REWARD = {"ner": "span_margin", "descramble": "neg_oracle_loss", "summarize": "rougeL"}
 
 
 def main(argv: Sequence[str] | None = None, *, task: str) -> int:

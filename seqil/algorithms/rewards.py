@@ -3,9 +3,12 @@
 A reward scores finished outputs. Built in, by name:
 
 - every metric of ``seqil.metrics`` with a per-example score (``rouge1``, ``rouge2``,
-  ``rougeL``, ``rougeLsum``, ``gleu``, ``bleu``, ``chrf``, ``span_f1``, ``token_accuracy``,
-  ``exact_match``, ``kendall_tau``) — on the decoded text against the example's references,
-  scaled to [0, 1] (BLEU and chrF are 0–100 in sacrebleu);
+  ``rougeL``, ``rougeLsum``, ``gleu``, ``bleu``, ``chrf``, ``span_f1``, ``span_margin``,
+  ``token_accuracy``, ``exact_match``, ``kendall_tau``) — on the decoded text against the
+  example's references, scaled to [0, 1] (BLEU and chrF are 0–100 in sacrebleu) except
+  ``span_margin``, a count: TP − ½(FP + FN) entities of the sentence, the NER reward aligned
+  with corpus span F1 (sentence ``span_f1`` pays its maximum for all-``O`` on an entity-free
+  sentence; see :class:`seqil.metrics.tagging.SpanMarginMetric`);
 - ``neg_oracle_loss``: −ℓ(ŷ, y*), the task oracle's loss on token ids.
 
 User reward functions use TRL's signature: ``f(prompts, completions, completion_ids,
@@ -35,7 +38,7 @@ RewardFn = Callable[..., list[float | None]]
 _SCALE = {"bleu": 0.01, "chrf": 0.01}
 METRIC_REWARDS = (
     "rouge1", "rouge2", "rougeL", "rougeLsum", "gleu", "bleu", "chrf", "span_f1",
-    "token_accuracy", "exact_match", "kendall_tau",
+    "span_margin", "token_accuracy", "exact_match", "kendall_tau",
 )  # fmt: skip
 BUILTIN = (*METRIC_REWARDS, "neg_oracle_loss")
 

@@ -23,6 +23,9 @@ chrf                      ``chrf`` (0–100)                       best referenc
 gleu                      ``gleu`` (0–1, corpus GLEU)            best reference per example
 span_f1                   ``span_f1``, ``span_precision``,       the FIRST reference only
                           ``span_recall`` (micro, 0–1)
+span_margin               ``span_margin`` (mean of TP − ½(FP +   the FIRST reference only
+                          FN) per sentence), ``span_tp``,
+                          ``span_fp``, ``span_fn`` (totals)
 token_accuracy            ``token_accuracy`` (micro, 0–1)        best reference per example
 exact_match               ``exact_match`` (0–1)                  any reference
 kendall_tau               ``kendall_tau`` (mean, −1..1)          max over references
@@ -42,7 +45,7 @@ from typing import Any
 from seqil.errors import SeqilError, UnknownNameError
 from seqil.metrics.base import Metric
 from seqil.metrics.ordering import ExactMatchMetric, KendallTauMetric, kendall_tau
-from seqil.metrics.tagging import SpanF1Metric, TokenAccuracyMetric
+from seqil.metrics.tagging import SpanF1Metric, SpanMarginMetric, TokenAccuracyMetric
 from seqil.metrics.text import BleuMetric, ChrfMetric, GleuMetric, RougeMetric
 
 _REGISTRY: dict[str, Callable[..., Metric]] = {
@@ -54,6 +57,7 @@ _REGISTRY: dict[str, Callable[..., Metric]] = {
     "chrf": ChrfMetric,
     "gleu": GleuMetric,
     "span_f1": SpanF1Metric,
+    "span_margin": SpanMarginMetric,
     "token_accuracy": TokenAccuracyMetric,
     "exact_match": ExactMatchMetric,
     "kendall_tau": KendallTauMetric,
@@ -93,6 +97,7 @@ __all__ = [
     "Metric",
     "RougeMetric",
     "SpanF1Metric",
+    "SpanMarginMetric",
     "TokenAccuracyMetric",
     "get_metric",
     "kendall_tau",

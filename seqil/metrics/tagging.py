@@ -1,8 +1,8 @@
-"""Tagging metrics: entity-level F1 (seqeval) and token accuracy.
+"""Tagging metrics: entity-level F1 (seqeval), the span margin reward and token accuracy.
 
-``span_f1`` takes an example as a space-separated tag string (``"B-person I-person O"``) or as a
-list of tags (``["B-person", "I-person", "O"]``). A reference is one of those, or several
-of them:
+``span_f1`` and ``span_margin`` take an example as a space-separated tag string
+(``"B-person I-person O"``) or as a list of tags (``["B-person", "I-person", "O"]``). A
+reference is one of those, or several of them:
 
 - a string, or a list of strings none of which contains whitespace, is ONE tag sequence;
 - a list whose items are lists of tags, or strings with whitespace, is SEVERAL references.
@@ -68,6 +68,28 @@ def _aligned(prediction: list[str], length: int) -> list[str]:
     return prediction + ["O"] * (length - len(prediction))
 
 
+def _span_options(name: str, mode: str | None, scheme: str | None) -> tuple[bool, str | None, Any]:
+    """Check the span metrics' ``mode`` / ``scheme``: (strict, scheme name, seqeval scheme)."""
+    if mode not in (None, "default", "strict"):
+        raise SeqilError(
+            f"metric {name!r}: option 'mode' must be 'default' or 'strict', got {mode!r}"
+        )
+    if scheme is not None and mode == "default":
+        raise SeqilError(f"metric {name!r}: option 'scheme' needs mode='strict'")
+    strict = mode == "strict" or scheme is not None
+    if not strict:
+        return False, scheme, None
+    scheme = scheme or "IOB2"
+    if scheme not in SEQEVAL_SCHEMES:
+        raise SeqilError(
+            f"metric {name!r}: unknown scheme {scheme!r}; expected one of: "
+            + ", ".join(SEQEVAL_SCHEMES)
+        )
+    from seqeval import scheme as seqeval_scheme
+
+    return True, scheme, getattr(seqeval_scheme, scheme)
+
+
 class SpanF1Metric(_TagInputs):
     """Entity-level (span) micro F1, precision and recall from seqeval.
 
@@ -97,33 +119,16 @@ class SpanF1Metric(_TagInputs):
     def __init__(
         self, *, mode: str | None = None, scheme: str | None = None, zero_division: int = 1
     ) -> None:
-        if mode not in (None, "default", "strict"):
-            raise SeqilError(
-                f"metric 'span_f1': option 'mode' must be 'default' or 'strict', got {mode!r}"
-            )
-        if scheme is not None and mode == "default":
-            raise SeqilError("metric 'span_f1': option 'scheme' needs mode='strict'")
         if zero_division not in (0, 1):
             raise SeqilError(
                 f"metric 'span_f1': option 'zero_division' must be 0 or 1, got {zero_division!r}"
             )
-        self.strict = mode == "strict" or scheme is not None
+        self.strict, self.scheme, self._scheme = _span_options(self.name, mode, scheme)
         self.zero_division = int(zero_division)
-        self._scheme: Any = None
         if self.strict:
-            scheme = scheme or "IOB2"
-            if scheme not in SEQEVAL_SCHEMES:
-                raise SeqilError(
-                    f"metric 'span_f1': unknown scheme {scheme!r}; expected one of: "
-                    + ", ".join(SEQEVAL_SCHEMES)
-                )
-            from seqeval import scheme as seqeval_scheme
             from seqeval.metrics.v1 import precision_recall_fscore_support
-
-            self._scheme = getattr(seqeval_scheme, scheme)
         else:
             from seqeval.metrics.sequence_labeling import precision_recall_fscore_support
-        self.scheme = scheme
         self._prfs = precision_recall_fscore_support
 
     def _counts(self, y_true: list[list[str]], y_pred: list[list[str]]) -> tuple[float, ...]:
@@ -164,6 +169,93 @@ class SpanF1Metric(_TagInputs):
     def _score(self, prediction: list[str], references: list[list[str]]) -> float:
         truth = references[0]
         return self._counts([truth], [_aligned(prediction, len(truth))])[2]
+
+
+class SpanMarginMetric(_TagInputs):
+    """Per-sentence span margin TP − ½(FP + FN): a reward aligned with corpus span F1.
+
+    TP, FP and FN count one sentence's entities (spans as seqeval extracts them: same type,
+    start and end) that are correct, spurious and missed. ``score`` is that sentence's
+    margin; ``compute`` gives its mean over sentences (key ``span_margin``) and the corpus
+    totals ``span_tp``, ``span_fp``, ``span_fn`` (from which seqeval's micro P / R / F1
+    follow exactly). Predictions are cut / padded with ``O`` as for ``span_f1``.
+
+    Why not sentence-level span F1 as the reward. With ``zero_division=1`` an entity-free
+    sentence tagged all-``O`` scores 1, the maximum; on WNUT-17, 64 % of the sentences have
+    no entity, so a policy-gradient learner (SCST, REINFORCE) is paid most for all-``O``.
+    The corpus metric is instead F1 = 2TP / (2TP + FP + FN) over corpus totals, to which an
+    entity-free sentence tagged all-``O`` contributes nothing. Here it also scores 0.
+
+    Alignment with corpus F1. Let TP, FP be the corpus totals and G = TP + FN the number of
+    gold entities (fixed by the data). If one sentence's output changes its counts by
+    (Δtp, Δfp) (so Δfn = −Δtp), corpus F1 = 2TP / (TP + FP + G) rises iff
+
+        Δtp · (G + FP) > Δfp · TP,   i.e.   Δ(tp − λ·fp) > 0,   λ = TP / (G + FP) = F1 / (2 − F1).
+
+    Per sentence, tp − ½(fp + fn) = (3/2)(tp − fp/3) − g/2, with g the sentence's gold
+    entities: a constant of the example, which a per-example baseline (SCST's greedy decode)
+    cancels. So the margin is the exact ascent direction of corpus F1 where F1 = ½ (λ = ⅓),
+    and at any F1 a change that gains true positives without adding false ones (or removes
+    false ones without losing true ones) raises both. Below F1 = ½, λ* < ⅓, so the margin
+    charges a spurious entity somewhat more than corpus F1 does; it still pays +3/2 for
+    each entity found against −½ for a wrong guess, so tagging an entity pays whenever it
+    is right more than a quarter of the time, where sentence F1 charged every wrong guess
+    on an entity-free sentence the full reward.
+
+    Options: ``mode`` and ``scheme`` as for ``span_f1`` (strict mode counts only spans valid
+    in the scheme).
+    """
+
+    name = "span_margin"
+
+    def __init__(self, *, mode: str | None = None, scheme: str | None = None) -> None:
+        self.strict, self.scheme, self._scheme = _span_options(self.name, mode, scheme)
+
+    def _spans(self, tags: list[str]) -> set[tuple[str, int, int]]:
+        """seqeval's entity spans of one sentence as (type, start, end)."""
+        if not self.strict:
+            from seqeval.metrics.sequence_labeling import get_entities
+
+            return set(get_entities(tags))
+        from seqeval.scheme import Entities
+
+        try:
+            entities = Entities([tags], self._scheme).entities[0]
+        except (KeyError, ValueError) as err:
+            problem = str(err) if isinstance(err, ValueError) else f"unknown tag prefix {err}"
+            raise SeqilError(
+                f"metric 'span_margin' (strict {self.scheme}): tag not valid in the scheme: "
+                f"{problem}"
+            ) from err
+        return {(e.tag, e.start, e.end) for e in entities}
+
+    def _sentence_counts(self, prediction: list[str], truth: list[str]) -> tuple[int, int, int]:
+        gold = self._spans(truth)
+        guess = self._spans(_aligned(prediction, len(truth)))
+        correct = len(gold & guess)
+        return correct, len(guess) - correct, len(gold) - correct
+
+    def counts(self, prediction: Any, reference: Any) -> tuple[int, int, int]:
+        """(TP, FP, FN) of one example (several references: the first, as ``span_f1``)."""
+        truth = self._references(reference, None)[0]
+        return self._sentence_counts(self._prediction(prediction, None), truth)
+
+    def _compute(
+        self, predictions: list[list[str]], references: list[list[list[str]]]
+    ) -> dict[str, float]:
+        tp = fp = fn = 0
+        for index, (prediction, refs) in enumerate(zip(predictions, references, strict=True)):
+            try:
+                a, b, c = self._sentence_counts(prediction, refs[0])
+            except SeqilError as err:
+                raise SeqilError(f"example {index}: {err}") from err
+            tp, fp, fn = tp + a, fp + b, fn + c
+        margin = (tp - 0.5 * (fp + fn)) / len(predictions)
+        return {"span_margin": margin, "span_tp": tp, "span_fp": fp, "span_fn": fn}
+
+    def _score(self, prediction: list[str], references: list[list[str]]) -> float:
+        tp, fp, fn = self._sentence_counts(prediction, references[0])
+        return tp - 0.5 * (fp + fn)
 
 
 def _matches(prediction: list[str], reference: list[str]) -> tuple[int, int]:

@@ -21,16 +21,17 @@ ALL = [
     "rougeL",
     "rougeLsum",
     "span_f1",
+    "span_margin",
     "token_accuracy",
 ]
 
-# A valid two-example input for each metric (span_f1 needs tags).
+# A valid two-example input for each metric (span_f1 and span_margin need tags).
 TEXT = (["the cat sat", "a dog"], ["the cat sat", ["a dog", "one dog"]])
 TAGS = (["B-x O", "O"], ["B-x O", ["O", "B-x"]])
 
 
 def _inputs(name: str) -> tuple[list, list]:
-    return TAGS if name == "span_f1" else TEXT
+    return TAGS if name in ("span_f1", "span_margin") else TEXT
 
 
 def test_list_metrics() -> None:
@@ -86,7 +87,7 @@ def test_input_errors(name: str) -> None:
         metric.compute(predictions, [42, references[1]])
 
 
-@pytest.mark.parametrize("name", [n for n in ALL if n != "span_f1"])
+@pytest.mark.parametrize("name", [n for n in ALL if n not in ("span_f1", "span_margin")])
 def test_text_metrics_reject_non_string_references(name: str) -> None:
     with pytest.raises(SeqilError, match="example 0: reference 1 must be a string"):
         get_metric(name).compute(["a b"], [["a b", ["a", "b"]]])

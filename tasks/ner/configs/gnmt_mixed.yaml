@@ -3,5 +3,5 @@ task: ner
 num_train_epochs: 10
 learning_rate: 0.0005
 per_device_train_batch_size: 32
-reward: span_f1
+reward: span_margin
 alpha: 0.017

@@ -3,7 +3,7 @@ task: ner
 num_train_epochs: 10
 learning_rate: 0.0005
 per_device_train_batch_size: 32
-reward: span_f1
+reward: span_margin
 mixer_delta_start: 2
 mixer_delta_increment: 2
 mixer_delta_every: 200
