@@ -5,10 +5,17 @@ Layout under a run folder::
     rounds/manifest.json          format version, algorithm, seed, oracle, one record a round
     rounds/round-000/data/        the round's labelled trajectories (a Hugging Face dataset)
     rounds/round-000/model/       the policy trained on the aggregate after this round
+    rounds/round-000/optimizer/   the optimizer and LR-scheduler state at the end of that
+                                  training (``optimizer.pt``, ``scheduler.pt``: tensors and
+                                  plain values only, read back with ``weights_only=True``)
 
 Every write goes to a temporary name first and is renamed into place, and the manifest is
 rewritten atomically after each step, so a run killed at any moment resumes from the last
-completed step with no round lost or duplicated.
+completed step with no round lost or duplicated. A round's ``trained`` flag is written only
+after its model and optimizer state are both in place.
+
+``round_seed`` derives every per-round random stream (the Trainer's data order and dropout,
+the roll-in's sampling, the choice of roll-in inputs) from (run seed, round, purpose).
 """
 
 from __future__ import annotations
@@ -22,18 +29,45 @@ from typing import Any
 
 from seqil.errors import SeqilError
 
-FORMAT_VERSION = 1
+# 2: records carry the round's gradient steps; rounds save their optimizer / scheduler state.
+FORMAT_VERSION = 2
+
+SEED_PURPOSES = ("train", "collect", "inputs", "data")
+"""What a round seed is for: the Trainer's ``seed`` (dropout, data order), the roll-in's
+generator, the shuffle choosing ``rollin_examples`` inputs, the Trainer's ``data_seed``."""
+
+
+def round_seed(seed: int, round_index: int, purpose: str) -> int:
+    """A 31-bit seed for stream ``purpose`` of round ``round_index`` of the run seeded ``seed``.
+
+    Hashed by NumPy's ``SeedSequence([seed, round, purpose])`` rather than ``seed + round``:
+    with the sum, round 1 of seed 0 and round 0 of seed 1 drew the same stream, so runs meant
+    to be independent repeats shared their data order and dropout. Distinct triples give
+    distinct, uncorrelated streams (tested over seeds 0-9, rounds 0-9 and every purpose).
+    """
+    import numpy as np
+
+    if purpose not in SEED_PURPOSES:
+        raise SeqilError(f"unknown seed purpose {purpose!r}; expected one of {SEED_PURPOSES}")
+    if round_index < 0:
+        raise SeqilError(f"round index must be >= 0, got {round_index}")
+    # SeedSequence takes non-negative entropy: a negative seed maps to its 64-bit two's
+    # complement, which is injective over int64.
+    entropy = [int(seed) % 2**64, int(round_index), SEED_PURPOSES.index(purpose)]
+    return int(np.random.SeedSequence(entropy).generate_state(1, dtype=np.uint32)[0] >> 1)
 
 
 @dataclass(frozen=True)
 class RoundRecord:
-    """One aggregation round: what was collected and whether the policy was trained on it."""
+    """One aggregation round: what was collected, whether the policy was trained on it and
+    with how many gradient steps (``steps``, 0 until trained)."""
 
     index: int
     beta: float
     examples: int
     collected: bool = False
     trained: bool = False
+    steps: int = 0
 
     def __post_init__(self) -> None:
         if self.index < 0:
@@ -42,6 +76,8 @@ class RoundRecord:
             raise SeqilError(f"round {self.index}: beta must be in [0, 1], got {self.beta}")
         if self.examples < 0:
             raise SeqilError(f"round {self.index}: examples must be >= 0")
+        if self.steps < 0:
+            raise SeqilError(f"round {self.index}: steps must be >= 0")
         if self.trained and not self.collected:
             raise SeqilError(f"round {self.index}: trained before it was collected")
 
@@ -163,6 +199,41 @@ class RoundStore:
 
     def model_dir(self, index: int) -> Path:
         return self.round_dir(index) / "model"
+
+    def save_optimizer(self, index: int, optimizer: Any, scheduler: Any) -> None:
+        """The optimizer's and LR scheduler's ``state_dict`` after round ``index``'s training."""
+        if not self.writer:
+            return
+        import torch
+
+        def write(folder: str) -> None:
+            Path(folder).mkdir(parents=True)
+            torch.save(optimizer.state_dict(), Path(folder) / "optimizer.pt")
+            torch.save(scheduler.state_dict(), Path(folder) / "scheduler.pt")
+
+        self._atomic_dir(self.round_dir(index) / "optimizer", write)
+
+    def load_optimizer(self, index: int) -> tuple[dict[str, Any], dict[str, Any]]:
+        """(optimizer state, scheduler state) saved after round ``index``.
+
+        Read with ``weights_only=True``: tensors and plain containers only, never arbitrary
+        pickled objects (a run folder may come from elsewhere).
+        """
+        import torch
+
+        folder = self.round_dir(index) / "optimizer"
+        states = []
+        for name in ("optimizer.pt", "scheduler.pt"):
+            path = folder / name
+            if not path.is_file():
+                raise SeqilError(
+                    f"{path}: round {index} is marked trained but its optimizer state is missing"
+                )
+            try:
+                states.append(torch.load(path, map_location="cpu", weights_only=True))
+            except Exception as error:  # noqa: BLE001 — unreadable or unsafe: one clear line
+                raise SeqilError(f"{path}: not a readable optimizer state ({error})") from None
+        return states[0], states[1]
 
     @staticmethod
     def _atomic_dir(target: Path, writer: Any) -> None:

@@ -101,37 +101,76 @@ def test_dagger_labels_are_the_oracles(tmp_path: Path) -> None:
                 checked += 1
         assert checked > 100
     manifest = json.loads((tmp_path / "run" / "rounds" / "manifest.json").read_text())
-    assert manifest["format_version"] == 1
+    assert manifest["format_version"] == 2
     assert [r["beta"] for r in manifest["rounds"]] == [1.0, 0.5]
     assert all(r["trained"] for r in manifest["rounds"])
 
 
-def test_dagger_resume_reproduces_the_uninterrupted_run(tmp_path: Path, monkeypatch) -> None:
+class _Killed(KeyboardInterrupt):
+    """The signal a killed run dies of, raised where the test chooses."""
+
+
+@pytest.mark.parametrize("crash", ["between_rounds", "mid_round"])
+def test_dagger_resume_reproduces_the_uninterrupted_run(
+    crash: str, tmp_path: Path, monkeypatch
+) -> None:
+    """A run killed in round 1 and resumed ends bit for bit where the uninterrupted one does.
+
+    96 examples, batch 32, 3 epochs over 3 rounds: 3 steps a round, 9 in all, with a warm-up
+    of 4 steps that spans the first round boundary. The resumed run must continue the one
+    optimizer and the one LR schedule from round 0's saved state: a fresh AdamW changes the
+    weights, a fresh schedule changes the learning rates it records.
+    """
     from safetensors.torch import load_file
+    from transformers import TrainerCallback
 
     import seqil.algorithms.dagger as dagger
 
-    args = ["--max-train-examples", "96", "--num-train-epochs", "2", "--rounds", "3"]
+    args = ["--max-train-examples", "96", "--num-train-epochs", "3", "--rounds", "3",
+            "--warmup-steps", "4"]  # fmt: skip
+    lrs: list[float] = []
+
+    class Record(TrainerCallback):
+        def __init__(self, kill_at: int | None) -> None:
+            self.kill_at = kill_at
+
+        def on_step_begin(self, args, state, control, optimizer=None, **kwargs):
+            lrs.append(float(optimizer.param_groups[0]["lr"]))
+
+        def on_step_end(self, args, state, control, **kwargs):
+            if state.global_step == self.kill_at:
+                raise _Killed("killed mid-round")
+
+    real = dagger.make_trainer
+    calls = {"n": 0, "kill": False}
+
+    def instrumented(*a, callbacks=None, **k):
+        calls["n"] += 1
+        killing = calls["kill"] and calls["n"] == 2  # the Trainer of round 1
+        if crash == "between_rounds" and killing:
+            raise _Killed("killed before round 1 trains")
+        kill_at = 2 if crash == "mid_round" and killing else None
+        return real(*a, callbacks=[*(callbacks or []), Record(kill_at)], **k)
+
+    monkeypatch.setattr(dagger, "make_trainer", instrumented)
     _, train = get_algorithm("dagger")
     full = train(_config("dagger", "descramble", tmp_path / "full", *args))
-
-    calls = {"n": 0}
-    real = dagger.make_trainer
-
-    def crash_in_round_two(*a, **k):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt("killed")
-        return real(*a, **k)
-
-    monkeypatch.setattr(dagger, "make_trainer", crash_in_round_two)
-    with pytest.raises(KeyboardInterrupt):
+    full_lrs, lrs[:] = list(lrs), []
+    assert full["train_steps"] == 9 and len(full_lrs) == 9
+    calls.update(n=0, kill=True)
+    with pytest.raises(_Killed):
         train(_config("dagger", "descramble", tmp_path / "cut", *args))
-    monkeypatch.setattr(dagger, "make_trainer", real)
     manifest = json.loads((tmp_path / "cut" / "rounds" / "manifest.json").read_text())
     assert [r["trained"] for r in manifest["rounds"]] == [True, False]
+    # Round 0's optimizer and scheduler state: plain tensors, loadable without unpickling.
+    saved = tmp_path / "cut" / "rounds" / "round-000" / "optimizer"
+    assert torch.load(saved / "optimizer.pt", weights_only=True)["state"]
+    assert torch.load(saved / "scheduler.pt", weights_only=True)["last_epoch"] == 3
+    lrs[:] = []
+    calls["kill"] = False
     resumed = train(_config("dagger", "descramble", tmp_path / "cut", *args, "--resume"))
 
+    assert lrs == full_lrs[3:]  # rounds 1 and 2 continue the schedule (no restart, no re-warm-up)
     assert resumed == full
     a = load_file(str(tmp_path / "full" / "model.safetensors"))
     b = load_file(str(tmp_path / "cut" / "model.safetensors"))
