@@ -43,6 +43,14 @@ SPLIT_FILE_STEMS: dict[str, tuple[str, ...]] = {
     "validation": ("dev", "validation", "valid", "val", "development"),
     "test": ("test", "testing"),
 }
+# CoNLL-2002 / 2003's own names put the split in the extension after a language prefix
+# (``eng.train``, ``eng.testa``, ``eng.testb``; ``deu.*``, ``esp.*``, ``ned.*``): testa is the
+# development set and testb the test set. Tried after the stems above.
+SPLIT_FILE_EXTENSIONS: dict[str, tuple[str, ...]] = {
+    "train": ("train",),
+    "validation": ("testa",),
+    "test": ("testb",),
+}
 
 
 def normalize_split(split: str) -> str:
@@ -102,13 +110,36 @@ def as_local_paths(source: Source) -> list[Path] | None:
 
 
 def find_split_file(directory: Path, split: str, suffixes: Sequence[str]) -> Path | None:
-    """The file holding ``split`` in ``directory`` (``dev.conll``, ``train.jsonl`` …), if any."""
+    """The file holding ``split`` in ``directory`` (``dev.conll``, ``train.jsonl`` …), if any.
+
+    Names are compared case-insensitively: first ``<stem><suffix>`` for the stems of
+    :data:`SPLIT_FILE_STEMS`, then CoNLL-2003's ``<prefix>.<ext><suffix>`` (``eng.train``,
+    ``eng.testa`` = validation, ``eng.testb`` = test; :data:`SPLIT_FILE_EXTENSIONS`).
+
+    Raises:
+        SeqilError: several CoNLL-2003-style files match (``eng.train`` and ``deu.train``).
+    """
     by_name = {p.name.lower(): p for p in directory.iterdir() if p.is_file()}
     for stem in SPLIT_FILE_STEMS[split]:
         for suffix in suffixes:
             hit = by_name.get(f"{stem}{suffix}")
             if hit is not None:
                 return hit
+    for extension in SPLIT_FILE_EXTENSIONS[split]:
+        for suffix in suffixes:
+            ending = f".{extension}{suffix}"
+            hits = sorted(
+                path
+                for name, path in by_name.items()
+                if name.endswith(ending) and len(name) > len(ending)
+            )
+            if len(hits) > 1:
+                raise SeqilError(
+                    f"{directory}: several files for split {split!r} "
+                    f"({', '.join(p.name for p in hits)}); keep one language's files per folder"
+                )
+            if hits:
+                return hits[0]
     return None
 
 
@@ -125,8 +156,11 @@ def split_files(directory: Path, suffixes: Sequence[str]) -> dict[str, Path]:
 def require_split_file(directory: Path, split: str, suffixes: Sequence[str]) -> Path:
     hit = find_split_file(directory, split, suffixes)
     if hit is None:
-        names = ", ".join(f"{s}{x}" for s in SPLIT_FILE_STEMS[split] for x in suffixes[:2])
-        raise SeqilError(f"{directory}: no file for split {split!r} (looked for {names} …)")
+        names = [f"{s}{x}" for s in SPLIT_FILE_STEMS[split] for x in suffixes[:2]]
+        names += [f"*.{e}" for e in SPLIT_FILE_EXTENSIONS[split]]
+        raise SeqilError(
+            f"{directory}: no file for split {split!r} (looked for {', '.join(names)} …)"
+        )
     return hit
 
 

@@ -8,11 +8,13 @@
   correct output is exactly one action per source word; the action mask allows the tags while
   the prefix is shorter than the source and only EOS once it has one tag per word.
 
-Data: CoNLL files (token first, tag last; IOB1 / IOB2 / BIOES converted to IOB2 on load), the
-hub's ``wnut_17`` / ``conll2003`` layouts (``tokens`` + integer ``ner_tags`` with a
-ClassLabel feature), or the embedded default — a small **synthetic** sample generated from
-templates and gazetteers of the six WNUT-17 types (400 train / 100 validation / 100 test
-sentences by default), for smoke runs only: it is not real data.
+Data: CoNLL files (token first, tag last; IOB1 / IOB2 / BIOES converted to IOB2 on load; a
+folder of split files such as ``train.conll`` or CoNLL-2003's ``eng.train`` /
+``eng.testa`` / ``eng.testb``), the hub's ``wnut_17`` / ``conll2003`` layouts (``tokens`` +
+integer ``ner_tags`` with a ClassLabel feature), or the embedded default — a small
+**synthetic** sample generated from templates and gazetteers of the six WNUT-17 types (400
+train / 100 validation / 100 test sentences by default), for smoke runs only: it is not
+real data.
 """
 
 from __future__ import annotations
@@ -281,7 +283,8 @@ class NERTask(Task):
 
     def _load_local(self, paths: list[Path], split: str, encoding: str) -> datasets.Dataset:
         """CoNLL: a file (read whole, whatever ``split``), several files, or a directory of
-        split files (``train.conll``, ``dev.conll`` / ``validation.conll``, ``test.conll``)."""
+        split files (``train.conll``, ``dev.conll`` / ``validation.conll``, ``test.conll``, or
+        CoNLL-2003's ``eng.train``, ``eng.testa`` = validation, ``eng.testb`` = test)."""
         if len(paths) == 1 and paths[0].is_dir():
             files = [require_split_file(paths[0], split, self.split_suffixes)]
         else:

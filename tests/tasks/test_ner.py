@@ -93,6 +93,36 @@ def test_directory_of_split_files(write, tmp_path) -> None:
         task.load(write("blank.conll", "\n\n"))
 
 
+def test_conll2003_file_names(write, tmp_path) -> None:
+    """CoNLL-2003's own layout: eng.train, eng.testa (= validation), eng.testb (= test),
+    four columns (word, POS, chunk, NE) in IOB1, with -DOCSTART- lines."""
+    header = "-DOCSTART- -X- -X- O\n\n"
+    write("c/eng.train", header + "EU NNP I-NP I-ORG\nrejects VBZ I-VP O\n\nHi UH I-INTJ O\n")
+    write("c/eng.testa", header + "Peter NNP I-NP I-PER\nBlackburn NNP I-NP I-PER\n")
+    write("c/eng.testb", header + "Bonn NNP I-NP I-LOC\n\na DT I-NP O\n\nb DT I-NP O\n")
+    write("c/README", "not data")
+    task = get_task("ner")
+    train = task.load(tmp_path / "c", split="train")
+    assert train["source"] == ["EU rejects", "Hi"]
+    assert train["target"] == ["B-ORG O", "O"]  # IOB1 → IOB2
+    assert task.load(tmp_path / "c", split="validation")["target"] == ["B-PER I-PER"]
+    assert task.load(tmp_path / "c", split="dev")["target"] == ["B-PER I-PER"]
+    assert len(task.load(tmp_path / "c", split="test")) == 3
+    # Upper case names (some copies) work too; two languages in one folder are ambiguous.
+    write("u/ENG.TRAIN", CONLL)
+    assert len(task.load(tmp_path / "u", split="train")) == 2
+    write("two/eng.train", CONLL)
+    write("two/deu.train", CONLL)
+    with pytest.raises(SeqilError, match="several files for split 'train'.*deu.train.*eng.train"):
+        task.load(tmp_path / "two", split="train")
+    # A folder that has train.conll keeps using it.
+    write("both/train.conll", "a O\n")
+    write("both/eng.train", CONLL)
+    assert task.load(tmp_path / "both", split="train")["source"] == ["a"]
+    with pytest.raises(SeqilError, match=r"no file for split 'test'.*\*\.testb"):
+        task.load(tmp_path / "u", split="test")
+
+
 def _wnut_like() -> datasets.Dataset:
     features = datasets.Features(
         {
