@@ -4,14 +4,18 @@ AggreVaTe (Ross and Bagnell 2014) rolls in with the learner (or a mixture β_i �
 (1 − β_i) π̂_i, as DAgger does) and minimises the expert's cost-to-go Q*(s, a) at the
 visited states instead of imitating one action. With an exact oracle every state's whole
 Q* row is known, so — as in AggreVaTeD (Sun et al. 2017) — each trajectory is one example
-whose target at state t is the distribution p(a | s_t) ∝ exp(−Q*(s_t, a) / τ): one
-forward/backward trains all T states cost-sensitively.
+whose target at state t is the distribution p(a | s_t) ∝ exp(−Q*(s_t, a) / τ) over the
+actions the task allows at s_t (zero elsewhere; ``engine.soft_targets``), with τ in units of
+the state's smallest non-zero cost gap, so one value means the same on integer Hamming /
+Kendall-τ costs and on ROUGE-L's fractions: one forward/backward trains all T states
+cost-sensitively.
 
 Where the oracle is approximate (BLEU, GLEU, ROUGE-2) Q* is estimated LOLS-style (Chang et
 al. 2015): per trajectory one time step t is sampled, a few candidate actions are tried
 there (the learner's top-k and the oracle's choice), each is completed by a roll-out with
 the expert (the oracle's best suffix), the learner, or a per-roll mixture (β_out = 0.5 in
-LOLS), and the final losses become the cost-sensitive target at that one state.
+LOLS), and the final losses become the cost-sensitive target at that one state. The
+candidates are allowed actions only, so the target there lives on the allowed set too.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import torch
 from seqil.algorithms.dagger import DAggerConfig, dagger_collector, train_rounds
 from seqil.algorithms.engine import (
     IGNORE_INDEX,
+    SOFT_TEMPERATURE,
     Prepared,
     finish_run,
     pad_batch,
@@ -42,7 +47,13 @@ class AggreVaTeConfig(DAggerConfig):
 
     algo: str = field(default="aggrevate", metadata={"help": "the learner"})
     temperature: float = field(
-        default=0.5, metadata={"help": "τ of the soft targets p(a|s) ∝ exp(−Q*(s,a)/τ)"}
+        default=SOFT_TEMPERATURE,
+        metadata={
+            "help": "τ of the soft targets p(a|s) ∝ exp(−(Q*(s,a) − min Q*)/(τ·gap)) over the "
+            "state's allowed actions only; scale-free: gap is the state's smallest non-zero "
+            "cost difference, so the runner-up gets e^(−1/τ) of the best's weight (0.2: 0.7 %; "
+            "NER's gold tag keeps ≥ 92 % of the mass among 13 tags)"
+        },
     )
     cost_estimate: str = field(
         default="auto",
@@ -145,16 +156,28 @@ def collect_lols(
         prefix_tokens = torch.where(
             torch.arange(tokens.shape[1])[None, :] < step[:, None], tokens, pad
         )
+        # Every candidate is an action the task allows at the state (the soft target lives
+        # on allowed actions only, as for exact Q*): the learner's top-k among them, slots
+        # past the number of allowed actions repeating its best, and the oracle's choice.
         allowed = mask(input_ids.cpu(), prefix_tokens[:, : int(step.max())])
-        at_step = at_step.masked_fill(~allowed[:, : at_step.shape[1]], float("-inf"))
+        allowed = allowed[:, : at_step.shape[1]]
+        at_step = at_step.masked_fill(~allowed, float("-inf"))
         k = min(config.candidates, at_step.shape[1])
-        learner_top = at_step.topk(k, dim=-1).indices
-        oracle_choice = expert_at(prepared, prefix_tokens, step, references, ref_lengths)
+        top = at_step.topk(k, dim=-1)
+        learner_top = torch.where(torch.isfinite(top.values), top.indices, top.indices[:, :1])
+        oracle_choice = expert_at(
+            prepared, prefix_tokens, step, references, ref_lengths, allowed=allowed
+        )
         candidates = torch.cat([learner_top, oracle_choice[:, None]], dim=1)  # [B, K+1]
         costs = rollout_costs(
             prepared, config, input_ids, prefix_tokens, step, candidates, references,
             ref_lengths, generator,
         )  # fmt: skip
+        # A token tried twice (the oracle's choice is often the learner's top one) may get
+        # two different roll-out estimates under the mixture: it keeps the smaller, so each
+        # token has one cost, as the soft-target losses assume.
+        same = candidates[:, :, None] == candidates[:, None, :]
+        costs = torch.where(same, costs[:, None, :], float("inf")).amin(-1)
         best = candidates.gather(1, costs.argmin(1, keepdim=True)).squeeze(1)
         for i in range(batch):
             t = int(step[i])
@@ -181,11 +204,24 @@ def expert_at(
     step: torch.Tensor,
     references: torch.Tensor,
     ref_lengths: torch.Tensor,
+    allowed: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """[B] the oracle's deterministic choice at state ``step`` of each row."""
+    """[B] the oracle's deterministic choice at state ``step`` of each row.
+
+    With ``allowed`` ([B, V] bool, the task's mask at that state), a choice the task forbids
+    (e.g. a reference ``<unk>`` in summarisation) becomes the allowed action of least Q*.
+    """
     labels = prepared.oracle.label(prefix_tokens, step, references, ref_lengths)
-    targets = labels.targets(ignore_index=-1)[torch.arange(step.shape[0]), step]
-    return torch.where(targets < 0, torch.full_like(targets, prepared.eos_id), targets)
+    rows = torch.arange(step.shape[0])
+    targets = labels.targets(ignore_index=-1)[rows, step]
+    targets = torch.where(targets < 0, torch.full_like(targets, prepared.eos_id), targets)
+    if allowed is None:
+        return targets
+    ok = allowed.gather(1, targets[:, None])[:, 0]
+    if bool(ok.all()):
+        return targets
+    q = labels.dense(allowed.shape[1])[rows, step].masked_fill(~allowed, float("inf"))
+    return torch.where(ok, targets, q.argmin(-1))
 
 
 def rollout_costs(

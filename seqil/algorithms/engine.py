@@ -274,6 +274,53 @@ class Collator:
 
 
 # ---------------------------------------------------------------------- losses
+#: The soft targets' default τ, in units of each state's smallest non-zero cost gap (see
+#: ``soft_targets``): the runner-up gets e^{−1/τ} ≈ 0.7 % of the best action's weight, so on
+#: NER (Hamming: every wrong tag costs one more) the gold tag keeps 1 / (1 + 12 e^{−5}) ≈ 92 %
+#: of the mass among WNUT-17's 13 tags and 96 % among WikiANN's 7.
+SOFT_TEMPERATURE = 0.2
+#: A cost difference counts as a gap (not a tie) above this, relative to max(1, |best|):
+#: training costs are float32, and ties computed in float64 can round one ulp apart, while a
+#: real ROUGE-L gap is ≥ 2 / (n + m)(n + m + 1) ≈ 5e-5 for 100-token outputs and references.
+COST_GAP_RTOL = 1e-5
+
+
+def rollin_state_masks(
+    actions: Any,
+    input_ids: torch.Tensor,
+    decoder_input_ids: torch.Tensor,
+    steps: int,
+    vocab: int,
+) -> torch.Tensor:
+    """[B, steps, vocab] bool: the task's allowed actions at every state of a training batch.
+
+    A collected trajectory's decoder inputs are [start] + roll-in (``collect``, LOLS), so
+    state t is the prefix ``decoder_input_ids[:, 1 : t + 1]``: the start token is dropped (it
+    is EOS for BART, which a task's mask would read as a finished output). Padding in the
+    prefix is ignored by the masks, so rows shorter than the batch are fine.
+    """
+    return state_masks(actions, input_ids, decoder_input_ids[:, 1:], steps, vocab)
+
+
+def _gap_scaled_logits(
+    costs: torch.Tensor, temperature: float, dim: int = -1
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(−(Q − best) / (τ · gap), best) for costs ``Q`` (inf: not an action) along ``dim``.
+
+    ``gap`` is the smallest non-zero difference Q(a) − best over the finite entries (1 where
+    every finite entry ties the best: the target is then uniform over them, whatever τ).
+    Rows with no finite entry give −inf everywhere and best 0.
+    """
+    finite = torch.isfinite(costs)
+    best = torch.where(finite, costs, float("inf")).amin(dim=dim, keepdim=True)
+    best = torch.where(torch.isfinite(best), best, torch.zeros_like(best))
+    excess = torch.where(finite, costs - best, float("inf"))
+    tol = COST_GAP_RTOL * best.abs().clamp(min=1.0)
+    gap = torch.where(excess > tol, excess, float("inf")).amin(dim=dim, keepdim=True)
+    gap = torch.where(torch.isfinite(gap), gap, torch.ones_like(gap))
+    return torch.where(finite, -excess / (temperature * gap), float("-inf")), best
+
+
 def soft_targets(
     ref_tokens: torch.Tensor,
     ref_costs: torch.Tensor,
@@ -282,21 +329,31 @@ def soft_targets(
     vocab_size: int,
     eos_id: int,
     temperature: float,
+    allowed: torch.Tensor,
 ) -> torch.Tensor:
-    """Target distribution p(a | s_t) ∝ exp(−Q*(s_t, a) / τ) over the vocabulary.
+    """Target p(a | s_t) ∝ exp(−(Q*(s_t, a) − min Q*) / (τ · gap_t)) on the allowed actions.
+
+    AggreVaTeD's cost-sensitive target (Sun et al. 2017, §3) with exact Q*, restricted to the
+    actions the task allows at s_t (``allowed``; zero mass on every other token). Over the
+    whole vocabulary the thousands of tokens sharing the "other" cost would swamp the good
+    ones (NER at τ = 0.5: the gold tag kept ~0.1 % of the mass).
+
+    τ is scale-free: it is in units of gap_t, the state's smallest non-zero cost difference
+    among its allowed actions (integers for Hamming and Kendall-τ, about 0.02 for ROUGE-L),
+    so the runner-up always gets e^{−1/τ} of the best action's weight; where n − 1 allowed
+    actions are all one gap worse, the best keeps 1 / (1 + (n − 1) e^{−1/τ}). A small τ
+    approaches the hard oracle label; tied best actions share the mass equally.
 
     The dense reference form (B·T·V memory): training uses ``cost_sensitive_loss``, which
     computes the same loss without materialising p; tests check the two agree.
-
-    AggreVaTeD's cost-sensitive target (Sun et al. 2017, §3) with exact Q*; a small τ
-    approaches the hard oracle label, a large one spreads mass over near-optimal tokens.
 
     Args:
         ref_tokens: [B, M] reference ids (−1 for padding).
         ref_costs: [B, T, M] Q* of appending each reference token (inf for padding).
         other_cost: [B, T] Q* of any token outside the reference; eos_cost: [B, T].
+        allowed: [B, T, V] bool, the task's allowed actions per state (``state_masks``).
     Returns:
-        [B, T] rows of [V] probabilities; rows whose costs are all inf (padding) are 0.
+        [B, T] rows of [V] probabilities; rows with no allowed finite-cost action are 0.
     """
     batch, steps, _ = ref_costs.shape
     # A spare column V takes the padding; repeated tokens carry equal costs (amin of equals).
@@ -305,12 +362,9 @@ def soft_targets(
     dense.scatter_reduce_(2, index, ref_costs.to(dense.dtype), reduce="amin", include_self=False)
     dense = dense[..., :vocab_size]
     dense[:, :, eos_id] = eos_cost
-    # Costs are shifted by their minimum so that exp never underflows on the best token.
-    finite = torch.isfinite(dense)
-    best = torch.where(finite, dense, float("inf")).amin(dim=-1, keepdim=True)
-    best = torch.where(torch.isfinite(best), best, torch.zeros_like(best))
-    logits = torch.where(finite, -(dense - best) / temperature, float("-inf"))
-    valid = finite.any(dim=-1, keepdim=True)
+    dense = dense.masked_fill(~allowed[..., :vocab_size].to(dense.device), float("inf"))
+    logits, _ = _gap_scaled_logits(dense, temperature)
+    valid = torch.isfinite(logits).any(dim=-1, keepdim=True)
     probs = torch.softmax(torch.where(valid, logits, torch.zeros_like(logits)), dim=-1)
     return probs * valid
 
@@ -336,55 +390,60 @@ def cost_sensitive_loss(
     eos_id: int,
     temperature: float,
     positions: torch.Tensor,
+    allowed: torch.Tensor,
 ) -> torch.Tensor:
-    """−Σ_a p(a | s) log π(a | s) with p ∝ exp(−Q*/τ), without materialising p over V.
+    """−Σ_a p(a | s) log π(a | s) with p the ``soft_targets`` distribution (allowed actions
+    only, τ in units of the state's smallest cost gap), without materialising p over V.
 
-    Equal to ``soft_cross_entropy(logits, soft_targets(...))`` in value and gradient
+    Equal to ``soft_cross_entropy(logits, soft_targets(..., allowed))`` in value and gradient
     (tested), but Q* takes one value per distinct reference token, one for EOS and one
-    shared by the other V − |R| − 1 tokens, so the expectation splits into those three
-    groups; the "other" group needs only Σ_a log π(a) over the vocabulary. The gradient is
-    the cross-entropy one, π − p, written in one dense pass (``_SoftTargetNLL``), so the
-    loss costs what cross-entropy costs.
+    shared by the other allowed tokens, so the expectation splits into those three groups;
+    the "other" group needs only Σ_{a allowed} log π(a). π is the full softmax (the
+    disallowed tokens' probability is pushed down too). The gradient is the cross-entropy
+    one, π − p, written in one dense pass (``_SoftTargetNLL``), so the loss costs about what
+    cross-entropy costs: no [B, T, V] autograd graph, one masked sum over V more.
 
     Args:
         logits: [B, T, V]; ref_tokens: [B, M] (−1 padding); ref_costs: [B, T, M];
-        other_cost, eos_cost: [B, T]; positions: [B, T] bool, the states to train.
+        other_cost, eos_cost: [B, T]; positions: [B, T] bool, the states to train;
+        allowed: [B, T, V] bool, the task's allowed actions per state.
     """
     batch, steps, vocab = logits.shape
     width = ref_tokens.shape[1]
+    allowed = allowed[..., :vocab].to(logits.device)
     # Each distinct reference token once: drop padding, EOS and repeats.
     same = ref_tokens[:, :, None] == ref_tokens[:, None, :]
     earlier = torch.ones(width, width, dtype=torch.bool, device=logits.device).tril(-1)
     first = (ref_tokens >= 0) & (ref_tokens != eos_id) & ~(same & earlier).any(-1)
-    costs = ref_costs.float().masked_fill(~first[:, None, :], float("inf"))
-    n_other = (vocab - 1 - first.sum(1)).clamp(min=0)[:, None].float()  # [B, 1]
-    other = torch.where(
-        n_other > 0, other_cost.float(), torch.full_like(other_cost.float(), float("inf"))
-    )
-    eos = eos_cost.float()
-    best = torch.minimum(torch.minimum(costs.amin(-1) if width else eos, eos), other)
-    finite = torch.isfinite(best)
-    best = torch.where(finite, best, torch.zeros_like(best))
-
-    def weight(cost: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
-        return torch.where(torch.isfinite(cost), torch.exp(-(cost - shift) / temperature), 0.0)
-
-    w_ref = weight(costs, best[..., None])
-    w_eos = weight(eos, best)
-    w_other = weight(other, best)
-    z = w_ref.sum(-1) + w_eos + n_other * w_other
+    index = ref_tokens.clamp(min=0)[:, None, :].expand(batch, steps, width)
+    # The groups, each restricted to the allowed actions (inf: no such allowed action).
+    ref_ok = first[:, None, :] & allowed.gather(2, index)  # [B, T, M]
+    eos_ok = allowed[..., eos_id]
+    n_other = allowed.sum(-1) - ref_ok.sum(-1) - eos_ok.long()  # [B, T]
+    inf = float("inf")
+    costs = ref_costs.float().masked_fill(~ref_ok, inf)
+    eos = eos_cost.float().masked_fill(~eos_ok, inf)
+    other = other_cost.float().masked_fill(n_other <= 0, inf)
+    # The same scaling as soft_targets over the M + 2 distinct values.
+    values = torch.cat([costs, eos[..., None], other[..., None]], dim=-1)
+    scaled, _ = _gap_scaled_logits(values, temperature)
+    finite = torch.isfinite(scaled).any(-1)
+    weights = torch.exp(scaled)  # exp(−inf) = 0: not an allowed action
+    w_ref, w_eos, w_other = weights[..., :width], weights[..., width], weights[..., width + 1]
+    z = w_ref.sum(-1) + w_eos + n_other.float() * w_other
     train = positions & finite & (z > 0)
     # Each trained state weighs 1 / (number of trained states): the mean over states.
     state_weight = train.float() / train.sum().clamp(min=1)
     z = z.clamp(min=1e-30)
-    index = ref_tokens.clamp(min=0)[:, None, :].expand(batch, steps, width)
     return _SoftTargetNLL.apply(
         logits,
         index,
         w_ref / z[..., None],
         w_eos / z,
         w_other / z,
-        first[:, None, :].expand(batch, steps, width),
+        ref_ok,
+        eos_ok,
+        allowed,
         eos_id,
         state_weight,
     )
@@ -394,10 +453,11 @@ class _SoftTargetNLL(torch.autograd.Function):
     """Σ_s c_s · (−Σ_a p_s(a) log softmax(z_s)_a) for the grouped targets p, with the
     gradient c_s (softmax(z_s) − p_s) computed in place, as cross-entropy does.
 
-    p_s is p_other for every token except the distinct reference tokens (``first``),
-    which take p_ref, and EOS, which takes p_eos; Σ_a p_s(a) is 1 on trained states.
-    Autograd over the grouped expression would build one [B, T, V] gradient per term
-    (gather, sum, log-softmax) and add them; this builds one.
+    p_s is p_other on every allowed token except the allowed distinct reference tokens
+    (``ref_ok``), which take p_ref, and EOS (where allowed), which takes p_eos; it is 0 on
+    every disallowed token; Σ_a p_s(a) is 1 on trained states. Autograd over the grouped
+    expression would build one [B, T, V] gradient per term (gather, sum, log-softmax) and
+    add them; this builds one.
     """
 
     @staticmethod
@@ -405,45 +465,55 @@ class _SoftTargetNLL(torch.autograd.Function):
         ctx: Any,
         logits: torch.Tensor,  # [B, T, V]
         index: torch.Tensor,  # [B, T, M] reference ids (padding clamped to 0)
-        p_ref: torch.Tensor,  # [B, T, M], 0 where not ``first``
-        p_eos: torch.Tensor,  # [B, T]
-        p_other: torch.Tensor,  # [B, T]
-        first: torch.Tensor,  # [B, T, M] bool
+        p_ref: torch.Tensor,  # [B, T, M], 0 where not ``ref_ok``
+        p_eos: torch.Tensor,  # [B, T], 0 where EOS is not allowed
+        p_other: torch.Tensor,  # [B, T], 0 where no other token is allowed
+        ref_ok: torch.Tensor,  # [B, T, M] bool: a distinct, allowed reference token
+        eos_ok: torch.Tensor,  # [B, T] bool: EOS allowed
+        allowed: torch.Tensor,  # [B, T, V] bool
         eos_id: int,
         state_weight: torch.Tensor,  # [B, T]
     ) -> torch.Tensor:
-        vocab = logits.shape[-1]
         work = logits.detach().float()
         lse = torch.logsumexp(work, dim=-1)  # [B, T]
         lp_ref = work.gather(2, index) - lse[..., None]
         lp_eos = work[..., eos_id] - lse
-        # Σ_a log π(a) = Σ_a z_a − V · lse, subtracted in float64: V · lse is large.
-        lp_all = work.sum(-1).double() - vocab * lse.double()
-        lp_other = (lp_all - (lp_ref * first).sum(-1).double() - lp_eos.double()).float()
-        expected = (p_ref * lp_ref).sum(-1) + p_eos * lp_eos + p_other * lp_other
-        ctx.save_for_backward(logits, index, p_ref, p_eos, p_other, first, state_weight)
+        # Σ_{a allowed} log π(a) = Σ_{a allowed} z_a − n · lse, in float64: n · lse is large.
+        n_allowed = allowed.sum(-1).double()
+        lp_all = torch.where(allowed, work, 0.0).sum(-1).double() - n_allowed * lse.double()
+        lp_other = lp_all - (lp_ref * ref_ok).sum(-1).double() - (lp_eos * eos_ok).double()
+        expected = (p_ref * lp_ref).sum(-1) + p_eos * lp_eos + p_other * lp_other.float()
+        ctx.save_for_backward(
+            logits, index, p_ref, p_eos, p_other, ref_ok, eos_ok, allowed, state_weight
+        )
         ctx.eos_id = eos_id
         return -(state_weight * expected).sum()
 
     @staticmethod
     def backward(ctx: Any, grad_output: torch.Tensor):  # type: ignore[override]
-        logits, index, p_ref, p_eos, p_other, first, state_weight = ctx.saved_tensors
+        logits, index, p_ref, p_eos, p_other, ref_ok, eos_ok, allowed, state_weight = (
+            ctx.saved_tensors
+        )
         scale = (state_weight * grad_output)[..., None]  # [B, T, 1]
         softmax = torch.softmax(logits.detach().float(), dim=-1)
-        # c (softmax − p_other) in one fused pass, then the reference tokens and EOS take
-        # their own target instead of p_other (scatter_add: repeats, first = False, add 0).
-        grad = torch.addcmul(-(p_other[..., None] * scale), softmax, scale, out=softmax)
-        grad.scatter_add_(2, index, -(p_ref - p_other[..., None]) * first * scale)
-        grad[..., ctx.eos_id] -= (p_eos - p_other) * scale[..., 0]
-        return grad.to(logits.dtype), None, None, None, None, None, None, None
+        # c (softmax − p_other · allowed) in one fused pass, then the reference tokens and
+        # EOS take their own target instead of p_other (scatter_add: repeats add 0).
+        grad = softmax.mul_(scale).sub_(allowed * (p_other[..., None] * scale))
+        grad.scatter_add_(2, index, -(p_ref - p_other[..., None]) * ref_ok * scale)
+        grad[..., ctx.eos_id] -= (p_eos - p_other) * eos_ok * scale[..., 0]
+        return (grad.to(logits.dtype),) + (None,) * 9
 
 
 class ImitationTrainer(Seq2SeqTrainer):
     """A ``Seq2SeqTrainer`` that trains on roll-ins and, when present, soft targets.
 
     Args (beyond the Trainer's):
-        soft_temperature: τ of the soft targets built from the batch's cost table.
+        soft_temperature: τ of the soft targets built from the batch's cost table, in units
+            of each state's smallest non-zero cost gap (``soft_targets``).
         eos_id: the EOS id (the column of ``cost_eos``).
+        actions: the task's action constraint (``Prepared.action_mask()``, a
+            ``TaskActions``): the soft targets live on each state's allowed actions only.
+            Required for batches with a cost table; the hard-label path never uses it.
         batch_hook: ``f(trainer, model, inputs) -> inputs`` applied to every training
             batch before the loss (scheduled sampling rewrites decoder inputs here).
     """
@@ -451,14 +521,18 @@ class ImitationTrainer(Seq2SeqTrainer):
     def __init__(
         self,
         *args: Any,
-        soft_temperature: float = 1.0,
+        soft_temperature: float = SOFT_TEMPERATURE,
         eos_id: int = 1,
+        actions: Any = None,
         batch_hook: Callable[[Any, torch.nn.Module, dict[str, Any]], dict[str, Any]] | None = None,
         **kwargs: Any,
     ) -> None:
         super().__init__(*args, **kwargs)
+        if soft_temperature <= 0:
+            raise SeqilError(f"soft_temperature must be > 0, got {soft_temperature}")
         self.soft_temperature = soft_temperature
         self.eos_id = eos_id
+        self.actions = actions
         self.batch_hook = batch_hook
 
     def compute_loss(
@@ -485,9 +559,20 @@ class ImitationTrainer(Seq2SeqTrainer):
             decoder_input_ids = self.accelerator.unwrap_model(
                 model
             ).prepare_decoder_input_ids_from_labels(labels=labels.clamp(min=0))
+        if self.actions is None:
+            raise SeqilError(
+                "cost-sensitive targets live on the task's allowed actions: build the trainer "
+                "with actions=prepared.action_mask() (make_trainer does)"
+            )
         outputs = model(**inputs, decoder_input_ids=decoder_input_ids)
+        logits = outputs.logits
+        # The allowed actions of every state t = decoder_input_ids[:, 1 : t + 1], built on
+        # the CPU from the task's masks (a [B, T, V] bool; the candidate form where it has one).
+        allowed = rollin_state_masks(
+            self.actions, inputs["input_ids"], decoder_input_ids, logits.shape[1], logits.shape[2]
+        )
         loss = cost_sensitive_loss(
-            outputs.logits, *costs, self.eos_id, self.soft_temperature, labels != IGNORE_INDEX
+            logits, *costs, self.eos_id, self.soft_temperature, labels != IGNORE_INDEX, allowed
         )
         return (loss, outputs) if return_outputs else loss
 
@@ -530,7 +615,9 @@ def make_trainer(
     callbacks: list[Any] | None = None,
     **kwargs: Any,
 ) -> ImitationTrainer:
-    """An ``ImitationTrainer`` on ``train_dataset`` with the engine's collator."""
+    """An ``ImitationTrainer`` on ``train_dataset`` with the engine's collator and the
+    task's allowed actions (for soft targets; ``actions=`` in ``kwargs`` overrides them)."""
+    kwargs.setdefault("actions", prepared.action_mask())
     return ImitationTrainer(
         model=prepared.model,
         args=args or prepared.config,

@@ -1,4 +1,5 @@
-"""The soft-target losses against hand-computed values and against each other."""
+"""The soft-target losses against hand-computed values and against each other (the
+masked, allowed-actions-only form on real collected data: ``test_soft_targets.py``)."""
 
 from __future__ import annotations
 
@@ -12,14 +13,37 @@ EOS = 1
 
 
 def test_soft_targets_by_hand() -> None:
-    # V = 4: token 2 costs 0, token 3 (a repeat of nothing) costs 1, EOS costs 2, token 0
-    # (outside the reference) costs other = 1.
+    # V = 5: token 2 costs 0, token 3 costs 1, EOS costs 2, tokens 0 and 4 (outside the
+    # reference) cost other = 1; the task forbids token 0. The smallest non-zero gap is 1.
     ref_tokens = torch.tensor([[2, 3]])
     ref_costs = torch.tensor([[[0.0, 1.0]]])
     other, eos = torch.tensor([[1.0]]), torch.tensor([[2.0]])
-    p = soft_targets(ref_tokens, ref_costs, other, eos, vocab_size=4, eos_id=EOS, temperature=1.0)
-    w = torch.tensor([math.exp(-1), math.exp(-2), 1.0, math.exp(-1)])
+    allowed = torch.tensor([[[False, True, True, True, True]]])
+    p = soft_targets(ref_tokens, ref_costs, other, eos, 5, EOS, temperature=1.0, allowed=allowed)
+    w = torch.tensor([0.0, math.exp(-2), 1.0, math.exp(-1), math.exp(-1)])
     assert torch.allclose(p[0, 0], w / w.sum())
+
+
+def test_temperature_is_in_units_of_the_smallest_cost_gap() -> None:
+    # Costs 0.3, 0.32, 0.36 (gap 0.02) give the target of costs 0, 1, 3: scale-free.
+    ref_tokens = torch.tensor([[2, 3, 4]])
+    allowed = torch.tensor([[[False, False, True, True, True]]])
+    inf = torch.tensor([[float("inf")]])
+    tau = 0.5
+    small = soft_targets(
+        ref_tokens, torch.tensor([[[0.3, 0.32, 0.36]]]), inf, inf, 5, EOS, tau, allowed
+    )
+    units = soft_targets(
+        ref_tokens, torch.tensor([[[0.0, 1.0, 3.0]]]), inf, inf, 5, EOS, tau, allowed
+    )
+    w = torch.tensor([0.0, 0.0, 1.0, math.exp(-1 / tau), math.exp(-3 / tau)])
+    assert torch.allclose(small[0, 0], w / w.sum(), atol=1e-5)
+    assert torch.allclose(units[0, 0], w / w.sum())
+    # Every allowed action tied: uniform over them, whatever τ.
+    tied = soft_targets(
+        ref_tokens, torch.tensor([[[0.7, 0.7, 0.7]]]), inf, inf, 5, EOS, tau, allowed
+    )
+    assert torch.allclose(tied[0, 0, 2:], torch.full((3,), 1 / 3))
 
 
 def test_decomposed_loss_equals_dense_cross_entropy() -> None:
@@ -36,14 +60,15 @@ def test_decomposed_loss_equals_dense_cross_entropy() -> None:
     eos = torch.randint(0, 5, (batch, steps), generator=g).float()
     positions = torch.ones(batch, steps, dtype=torch.bool)
     positions[1, 4] = False
+    allowed = torch.ones(batch, steps, vocab, dtype=torch.bool)  # every action allowed
     for tau in (0.3, 1.0, 4.0):
-        targets = soft_targets(ref_tokens, ref_costs, other, eos, vocab, EOS, tau)
+        targets = soft_targets(ref_tokens, ref_costs, other, eos, vocab, EOS, tau, allowed)
         targets = targets * positions[..., None]
         dense_logits = logits.clone().requires_grad_(True)
         dense = soft_cross_entropy(dense_logits, targets)
         fast_logits = logits.clone().requires_grad_(True)
         fast = cost_sensitive_loss(
-            fast_logits, ref_tokens, ref_costs, other, eos, EOS, tau, positions
+            fast_logits, ref_tokens, ref_costs, other, eos, EOS, tau, positions, allowed
         )
         assert torch.allclose(dense, fast, atol=1e-5), (tau, dense, fast)
         # The hand-written backward (π − p per state) equals autograd through the dense loss.
@@ -60,8 +85,8 @@ def test_states_without_finite_costs_are_ignored() -> None:
     ref_costs = torch.tensor([[[inf], [0.0]]])
     other = torch.tensor([[inf, inf]])
     eos = torch.tensor([[inf, 1.0]])
-    loss = cost_sensitive_loss(
-        logits, ref_tokens, ref_costs, other, eos, EOS, 1.0, torch.ones(1, 2, dtype=torch.bool)
-    )
+    ones = torch.ones(1, 2, dtype=torch.bool)
+    allowed = torch.ones(1, 2, 5, dtype=torch.bool)
+    loss = cost_sensitive_loss(logits, ref_tokens, ref_costs, other, eos, EOS, 1.0, ones, allowed)
     # Only state 1 counts: p = softmax(-[0, 1]) over {3, EOS}; uniform π gives log 1/5.
     assert torch.allclose(loss, torch.tensor(math.log(5.0)))
