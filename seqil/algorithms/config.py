@@ -9,6 +9,7 @@ on a CPU wants something else (a larger learning rate, no checkpoints, no report
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
@@ -127,13 +128,54 @@ class ImitationConfig(Seq2SeqTrainingArguments):
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise SeqilError(f"{name} must be >= 1 when set, got {value}")
+        self._check_trainer_numbers()
         if self.output_dir is None:
             self.output_dir = os.path.join("runs", f"{self.task}-{self.algo}-seed{self.seed}")
-        super().__post_init__()
+        try:
+            super().__post_init__()
+        except ValueError as error:
+            # The Trainer's own checks raise ValueError (a traceback from the CLI); report
+            # them like ours, on one line.
+            raise SeqilError(" ".join(str(error).split())) from None
         import torch
 
         if not torch.cuda.is_available():
             self.dataloader_pin_memory = False  # pinning only helps a GPU (and warns without)
+
+    def _check_trainer_numbers(self) -> None:
+        """The Trainer's numeric options, checked before anything is built.
+
+        Without this a bad value surfaces late and as a traceback: a negative learning rate
+        in AdamW's constructor, a zero batch size in the DataLoader. ``not value > 0`` also
+        refuses NaN.
+        """
+
+        def need(ok: bool, name: str, rule: str) -> None:
+            if not ok:
+                raise SeqilError(f"{name} must be {rule}, got {getattr(self, name)!r}")
+
+        positive = ("learning_rate", "adam_epsilon")
+        for name in positive:
+            need(math.isfinite(getattr(self, name)) and getattr(self, name) > 0, name, "> 0")
+        if self.max_steps <= 0:  # epochs count only without a step budget
+            epochs = self.num_train_epochs
+            need(math.isfinite(epochs) and epochs > 0, "num_train_epochs", "> 0")
+        need(self.max_steps == -1 or self.max_steps >= 1, "max_steps", ">= 1, or -1 (epochs)")
+        for name in (
+            "per_device_train_batch_size",
+            "per_device_eval_batch_size",
+            "gradient_accumulation_steps",
+        ):
+            need(getattr(self, name) >= 1, name, ">= 1")
+        for name in ("warmup_steps", "dataloader_num_workers", "seed"):
+            need(getattr(self, name) >= 0, name, ">= 0")
+        for name in ("weight_decay", "max_grad_norm"):
+            value = getattr(self, name)
+            need(math.isfinite(value) and value >= 0, name, ">= 0 (0: none)")
+        for name in ("adam_beta1", "adam_beta2"):
+            need(0.0 <= getattr(self, name) < 1.0, name, "in [0, 1)")
+        need(0.0 <= self.label_smoothing_factor < 1.0, "label_smoothing_factor", "in [0, 1)")
+        need(self.logging_steps > 0, "logging_steps", "> 0")
 
     @property
     def source(self) -> str | list[str] | None:

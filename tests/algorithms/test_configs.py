@@ -55,3 +55,39 @@ def test_bad_configs_are_clear_errors(tmp_path: Path) -> None:
         parse_config(config_class, ["--task", "parsing", "--output-dir", str(tmp_path)])
     with pytest.raises(SeqilError, match="unknown option"):
         parse_config(config_class, ["--no-such-option", "1"])
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--learning-rate", "-1"], "learning_rate must be > 0, got -1.0"),
+        (["--learning-rate", "nan"], "learning_rate must be > 0, got nan"),
+        (["--num-train-epochs", "-2"], "num_train_epochs must be > 0"),
+        (["--max-steps", "0"], r"max_steps must be >= 1, or -1 \(epochs\), got 0"),
+        (["--per-device-eval-batch-size", "0"], "per_device_eval_batch_size must be >= 1"),
+        (["--gradient-accumulation-steps", "0"], "gradient_accumulation_steps must be >= 1"),
+        (["--warmup-steps", "-1"], "warmup_steps must be >= 0"),
+        (["--weight-decay", "-1"], "weight_decay must be >= 0"),
+        (["--max-grad-norm", "-0.5"], "max_grad_norm must be >= 0"),
+        (["--adam-beta2", "1"], r"adam_beta2 must be in \[0, 1\)"),
+        (["--adam-epsilon", "0"], "adam_epsilon must be > 0"),
+        (["--label-smoothing-factor", "1"], "label_smoothing_factor must be in"),
+        (["--seed", "-3"], "seed must be >= 0"),
+        (["--logging-steps", "0"], "logging_steps must be > 0"),
+        # The Trainer's own ValueError becomes a one-line SeqilError too.
+        (["--load-best-model-at-end", "true", "--eval-strategy", "steps"], "save and eval"),
+    ],
+)
+def test_bad_trainer_numbers_are_seqil_errors(args: list[str], message: str, tmp_path) -> None:
+    config_class, _ = get_algorithm("dagger")
+    with pytest.raises(SeqilError, match=message) as info:
+        parse_config(config_class, [*args, "--output-dir", str(tmp_path)])
+    assert "\n" not in str(info.value)
+
+
+def test_epochs_do_not_matter_under_a_step_budget(tmp_path: Path) -> None:
+    config_class, _ = get_algorithm("bc")
+    config = parse_config(
+        config_class, ["--max-steps", "5", "--num-train-epochs", "0", "--output-dir", str(tmp_path)]
+    )
+    assert config.max_steps == 5

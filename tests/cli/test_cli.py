@@ -82,3 +82,27 @@ def test_demo_expert_beats_random(capsys: pytest.CaptureFixture[str]) -> None:
         > by["descramble", "random"].metrics["kendall_tau"]
     )
     assert "oracle loss" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("flags", "field"),
+    [
+        (["--learning-rate", "-1"], "learning_rate"),
+        (["--num-train-epochs", "0"], "num_train_epochs"),
+        (["--per-device-train-batch-size", "0"], "per_device_train_batch_size"),
+        (["--weight-decay", "-0.1"], "weight_decay"),
+        (["--max-grad-norm", "-1"], "max_grad_norm"),
+        (["--warmup-steps", "-5"], "warmup_steps"),
+    ],
+)
+def test_bad_trainer_numbers_are_one_line_errors(
+    flags: list[str], field: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`seqil train --learning-rate -1` used to end in a torch traceback from AdamW."""
+    code = main(["train", "--algo", "bc", *flags, "--output-dir", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("seqil: error: " + field), err
+    assert "Traceback" not in err
+    assert not (tmp_path / "run").exists()  # refused before anything was built
