@@ -344,10 +344,14 @@ class DAggerCallback(TrainerCallback):
 # ---------------------------------------------------------------------- scheduled sampling
 class ScheduledSamplingCallback(TrainerCallback):
     """Scheduled sampling (Bengio et al. 2015) in a :class:`SeqilTrainerMixin` trainer: each
-    training batch's decoder inputs become the model's own greedy guesses with probability
-    1 − ε_i (two-pass parallel form, as ``seqil train --algo scheduled_sampling``), ε_i on
-    ``schedule`` over the run's steps; labels from the reference or the oracle. ε is logged
-    as ``scheduled_sampling/epsilon``.
+    training batch's decoder inputs become the model's own greedy actions with probability
+    1 − ε_i, ε_i on ``schedule`` over the run's steps — the batch rewrite of ``seqil train
+    --algo scheduled_sampling`` (``scheduled_sampling.mix_decoder_inputs``): the model's
+    tokens are drawn in eval mode under the task's action mask of the mixed prefix
+    (``model_pass`` ``sequential``: a greedy decode of the mixed prefix; ``parallel``: one
+    pass on the gold prefix), so every decoder input is a reachable state; labels from the
+    oracle (default) or the reference. ε is logged as ``scheduled_sampling/epsilon``; the
+    hook's ``last_from_model`` marks the substituted positions of the last batch.
     """
 
     def __init__(
@@ -360,20 +364,23 @@ class ScheduledSamplingCallback(TrainerCallback):
         end: float = 0.25,
         p: float = 0.999,
         k: float = 500.0,
-        labels_from: str = "reference",
+        labels_from: str = "oracle",
+        model_pass: str = "sequential",
         seed: int = 0,
     ) -> None:
-        from seqil.algorithms.scheduled_sampling import LABEL_SOURCES
+        from seqil.algorithms.scheduled_sampling import LABEL_SOURCES, MODEL_PASSES
         from seqil.algorithms.schedules import SCHEDULES
 
         if schedule not in SCHEDULES:
             raise SeqilError(f"schedule must be one of {', '.join(SCHEDULES)}")
         if labels_from not in LABEL_SOURCES:
             raise SeqilError(f"labels_from must be one of {', '.join(LABEL_SOURCES)}")
+        if model_pass not in MODEL_PASSES:
+            raise SeqilError(f"model_pass must be one of {', '.join(MODEL_PASSES)}")
         self.task, self.tokenizer, self.seed = task, tokenizer, seed
         self.options = SimpleNamespace(
             epsilon_schedule=schedule, epsilon_start=start, epsilon_end=end, epsilon_p=p,
-            epsilon_k=k, labels_from=labels_from,
+            epsilon_k=k, labels_from=labels_from, model_pass=model_pass,
         )  # fmt: skip
         self.hook: Any = None
         self.trainer: Any = None

@@ -153,6 +153,9 @@ def test_dagger_rows_are_trained_on_from_the_next_epoch(tmp_path) -> None:
 
 
 def test_scheduled_sampling_callback_rewrites_batches(tmp_path) -> None:
+    import math
+    from collections import Counter
+
     from seqil.callbacks import ScheduledSamplingCallback, SeqilSeq2SeqTrainer
 
     task, train, tok, model, args = _tiny("descramble", tmp_path, max_steps=8)
@@ -160,20 +163,50 @@ def test_scheduled_sampling_callback_rewrites_batches(tmp_path) -> None:
     trainer = SeqilSeq2SeqTrainer(
         model=model, args=args, train_dataset=encoded, data_collator=Collator(tok.pad_token_id)
     )
-    callback = ScheduledSamplingCallback(task, tok, start=0.0, end=0.0).attach(trainer)
-    seen = []
+    epsilon = 0.5
+    callback = ScheduledSamplingCallback(task, tok, start=epsilon, end=epsilon).attach(trainer)
+    assert callback.options.labels_from == "oracle"  # the default: consistent targets
+    counts = {"model": 0, "gold": 0}
+    eos, pad = tok.eos_token_id, tok.pad_token_id
 
-    def spy(trainer, model, inputs):
-        gold = model.prepare_decoder_input_ids_from_labels(labels=inputs["labels"])
-        seen.append(bool((inputs["decoder_input_ids"] != gold).any()))
+    references = []
+
+    def before(trainer, model, inputs):
+        references.append(inputs["labels"].clone())
         return inputs
 
+    def spy(trainer, model, inputs):
+        # The hook replaced the labels by the oracle's: the gold inputs are the reference's.
+        labels, decoder = references[-1], inputs["decoder_input_ids"]
+        gold = model.prepare_decoder_input_ids_from_labels(labels=labels)
+        from_model = callback.hook.last_from_model
+        content = ((labels != -100) & (labels != eos)).sum(1)
+        for b in range(labels.shape[0]):
+            m = int(content[b])
+            # A reachable descrambling prefix: source-bag words, no count exceeded.
+            bag = Counter(t for t in inputs["input_ids"][b].tolist() if t not in (pad, eos))
+            used = Counter(decoder[b, 1 : m + 1].tolist())
+            assert not used - bag and sum(used.values()) == m, b
+            # A gold position holds y_t unless the mixed prefix has already used it up.
+            reference, row = gold[b, 1 : m + 1].tolist(), decoder[b, 1 : m + 1].tolist()
+            for t in range(m):
+                if not from_model[b, t]:
+                    left = Counter(reference)[reference[t]] - Counter(row[:t])[reference[t]]
+                    assert row[t] == reference[t] or left == 0, (b, t)
+            counts["model"] += int(from_model[b, :m].sum())
+            counts["gold"] += m - int(from_model[b, :m].sum())
+            assert not from_model[b, m:].any()
+        return inputs
+
+    trainer.seqil_input_hooks.insert(0, before)
     trainer.seqil_input_hooks.append(spy)  # runs after the scheduled-sampling hook
     trainer.train()
-    assert seen and all(seen)  # ε = 0: model guesses replace gold inputs in every batch
+    n = counts["model"] + counts["gold"]
+    share = counts["gold"] / n  # ≈ 8 batches × 16 rows × ~10 words
+    assert n > 500 and abs(share - epsilon) <= 4 * math.sqrt(epsilon * (1 - epsilon) / n)
     logged = [h["scheduled_sampling/epsilon"] for h in trainer.state.log_history if "loss" in h]
-    assert logged and all(e == 0.0 for e in logged)
-    assert callback.hook.last_epsilon == 0.0
+    assert logged and all(e == epsilon for e in logged)
+    assert callback.hook.last_epsilon == epsilon
 
 
 def test_rl_loss_callback_in_a_plain_script(tmp_path, monkeypatch) -> None:

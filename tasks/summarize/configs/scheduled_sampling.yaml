@@ -1,4 +1,4 @@
-# Scheduled sampling on summarisation; oracle labels keep the targets consistent.
+# Scheduled sampling on summarisation; oracle labels keep the targets consistent after a substitution.
 task: summarize
 num_train_epochs: 10
 learning_rate: 0.001
@@ -7,3 +7,4 @@ epsilon_schedule: linear
 epsilon_start: 1.0
 epsilon_end: 0.25
 labels_from: oracle
+model_pass: sequential  # the model's tokens from a greedy decode of the mixed prefix
