@@ -11,7 +11,9 @@ is this trainer with other settings. A training step:
    the reward of the greedy decode of the same input (self-critical, Rennie et al. 2017),
    the batch mean, or none;
 4. one forward pass over the samples: L_rl = −Σ_t A_t log π(y^s_t | x, y^s_<t) / #tokens
-   (:func:`policy_gradient_loss`), with π the task-masked policy the samples came from;
+   (:func:`policy_gradient_loss`), with π the task-masked policy the samples came from,
+   scored in the sampler's state (eval mode: no dropout, gradients kept); MIXER's forced
+   positions get the plain (unmasked) cross-entropy of that pass instead;
 5. L = w_rl · L_rl + w_ml · L_ml (+ β_KL · KL(π ‖ π_ref)): Paulus et al. (2017) use
    w_rl = γ, w_ml = 1 − γ; Wu et al. (2016) w_ml = α, w_rl = 1; L_ml is teacher forcing.
 
@@ -27,6 +29,8 @@ from __future__ import annotations
 
 import copy
 from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from types import SimpleNamespace
 from typing import Any
@@ -213,6 +217,37 @@ def masked_log_probs(
     return picked, log_probs
 
 
+def mixer_ml_loss(
+    logits: torch.Tensor, tokens: torch.Tensor, positions: torch.Tensor
+) -> torch.Tensor:
+    """MIXER's XENT part (Ranzato et al. 2016, §3.3): mean over ``positions`` ([B, T]
+    bool, the forced reference tokens) of −log softmax(logits)[token], the plain
+    teacher-forcing cross-entropy over the whole vocabulary.
+
+    Unmasked on purpose: the reference may hold a token the task's decoding mask forbids
+    (summarisation's ``<unk>``), whose masked log-probability is −∞; teacher forcing
+    (``bc``, the ML term of ``mixed``) trains on it like any other token.
+
+    Args: logits [B, T, V]; tokens [B, T] (the forced references at ``positions``).
+    """
+    log_probs = torch.log_softmax(logits.float(), dim=-1)
+    picked = log_probs.gather(2, tokens.clamp(min=0)[..., None])[..., 0]
+    terms = torch.where(positions, picked, torch.zeros_like(picked))
+    return -terms.sum() / positions.sum().clamp(min=1)
+
+
+@contextmanager
+def sampler_mode(model: torch.nn.Module) -> Iterator[None]:
+    """Eval mode (dropout off, as ``roll_in`` samples) for the block, gradients kept; the
+    model's training mode is restored after it."""
+    was_training = model.training
+    model.eval()
+    try:
+        yield
+    finally:
+        model.train(was_training)
+
+
 def kl_to_reference(
     log_probs: torch.Tensor, ref_log_probs: torch.Tensor, mask: torch.Tensor
 ) -> torch.Tensor:
@@ -333,7 +368,6 @@ class RLObjective:
                 action_mask=self.actions, sample=True, temperature=rl.sample_temperature,
                 generator=self.generator, forced=forced, forced_lengths=forced_lengths,
             )  # fmt: skip
-        model.train()
         tokens = sample.tokens.to(device)  # [B, T], EOS included, pad after
         content = sample.content_lengths().tolist()
         outputs_ids = [row[:n] for row, n in zip(tokens.tolist(), content, strict=True)]
@@ -347,12 +381,16 @@ class RLObjective:
             model, input_ids, attention, prompts, columns, rewards, greedy_ids
         )
 
-        # 4. The policy's (masked) log-probabilities of its own samples.
+        # 4. The policy's (masked) log-probabilities of its own samples, under the state the
+        # sampler had: roll_in decodes in eval mode, so the scoring pass runs in eval mode
+        # too (no dropout; gradients kept) — with dropout on it would score another policy
+        # and the gradient would be for that one (DESIGN.md §3).
         start = torch.full((batch, 1), self._start_id(model), dtype=torch.long, device=device)
         decoder_inputs = torch.cat([start, tokens[:, :-1]], dim=1)
-        outputs = model(
-            input_ids=input_ids, attention_mask=attention, decoder_input_ids=decoder_inputs
-        )
+        with sampler_mode(model):
+            outputs = model(
+                input_ids=input_ids, attention_mask=attention, decoder_input_ids=decoder_inputs
+            )
         allowed = self._allowed(input_ids, tokens)
         picked, log_probs = masked_log_probs(outputs.logits, tokens, allowed)
         positions = torch.arange(tokens.shape[1], device=device)[None, :]
@@ -362,11 +400,15 @@ class RLObjective:
         if delta > 0:
             assert forced_lengths is not None
             rl_positions = live & (positions >= forced_lengths[:, None])
-            # MIXER's ML part: cross-entropy on the forced reference positions.
             ml_positions = live & ~rl_positions
-            ml = -torch.where(ml_positions, picked, torch.zeros_like(picked)).sum() / (
-                ml_positions.sum().clamp(min=1)
-            )
+            # MIXER's XENT part is teacher forcing on the forced reference prefix, trained
+            # as ``bc`` trains it (dropout on): its own pass over the same decoder inputs.
+            ml_logits = outputs.logits
+            if model.training and bool(ml_positions.any()):
+                ml_logits = model(
+                    input_ids=input_ids, attention_mask=attention, decoder_input_ids=decoder_inputs
+                ).logits
+            ml = mixer_ml_loss(ml_logits, tokens, ml_positions)
         advantages = advantages_from(returns, baseline, rl_positions, rl.normalize_advantages)
         rl_loss = policy_gradient_loss(picked, advantages, rl_positions)
         if rl.ml_weight > 0 and delta == 0:
@@ -476,7 +518,6 @@ class RLObjective:
                 model, input_ids, attention, max_length=prepared.task.max_target_length,
                 eos_id=prepared.eos_id, pad_id=prepared.pad_id, action_mask=self.actions,
             )  # fmt: skip
-            model.train()
             content = greedy.content_lengths().tolist()
             ids = [row[:n] for row, n in zip(greedy.tokens.tolist(), content, strict=True)]
         greedy_total, _ = self._score(prompts, ids, columns)
@@ -567,6 +608,8 @@ __all__ = [
     "combined_loss",
     "kl_to_reference",
     "masked_log_probs",
+    "mixer_ml_loss",
     "policy_gradient_loss",
+    "sampler_mode",
     "train_rl",
 ]

@@ -236,6 +236,134 @@ def test_potential_shaping_returns(tmp_path: Path, reward_module: str) -> None:
     assert returns[0].tolist() == pytest.approx([0.5, -0.5, 0.0, 0.5 - 2 / 3, 0.0])
 
 
+# ---------------------------------------------------------------------- the loss's policy
+def _objective(algo: str, out: Path, *extra: str, task: str = "descramble"):
+    """(prepared, RLObjective, one training batch) for ``algo`` on ``task``."""
+    from seqil.algorithms.engine import prepare
+    from seqil.algorithms.rl import RLCollator, RLObjective
+
+    config = _config(algo, out, *extra, task=task)
+    prepared = prepare(config)
+    rows = prepared.train.select(range(16))
+    batch = RLCollator(prepared.pad_id)(
+        [
+            {"input_ids": r["input_ids"], "labels": r["labels"], "example_index": i}
+            for i, r in enumerate(rows)
+        ]
+    )
+    prepared.model.train()
+    return prepared, RLObjective(prepared, config), batch
+
+
+class _Spy:
+    """Records the arguments of the RL module's loss functions during one ``loss`` call."""
+
+    def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        import seqil.algorithms.rl as rl
+
+        self.calls: dict[str, list] = {"masked_log_probs": [], "policy_gradient_loss": []}
+        for name in self.calls:
+            original = getattr(rl, name)
+
+            def wrapper(*args, _original=original, _name=name):
+                out = _original(*args)
+                self.calls[_name].append((args, out))
+                return out
+
+            monkeypatch.setattr(rl, name, wrapper)
+
+
+def _eval_log_probs(prepared, batch, tokens, allowed) -> torch.Tensor:
+    """log π(tokens) of the sampler's policy: eval mode (no dropout), the same mask."""
+    model = prepared.model
+    start = torch.full((tokens.shape[0], 1), prepared.pad_id, dtype=torch.long)
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        logits = model(
+            input_ids=batch["input_ids"], attention_mask=batch["attention_mask"],
+            decoder_input_ids=torch.cat([start, tokens[:, :-1]], dim=1),
+        ).logits  # fmt: skip
+    model.train(was_training)
+    return masked_log_probs(logits, tokens, allowed)[0]
+
+
+def test_rl_log_probs_are_those_of_the_sampling_policy(tmp_path, monkeypatch) -> None:
+    """With dropout 0.5 the sampler (eval mode) and a train-mode scoring pass are different
+    policies: the loss must use the log-probabilities of the one that sampled."""
+    prepared, objective, batch = _objective(
+        "reinforce", tmp_path / "x", "--dropout-rate", "0.5", "--reward", "neg_oracle_loss"
+    )
+    spy = _Spy(monkeypatch)
+    loss, _ = objective.loss(prepared.model, dict(batch), batch["example_index"], 0)
+    assert prepared.model.training  # restored for the rest of the step
+    (log_probs, _, mask), _ = spy.calls["policy_gradient_loss"][0]
+    (_, tokens, allowed), _ = spy.calls["masked_log_probs"][0]
+    assert log_probs.requires_grad  # the policy gradient still flows
+    expected = _eval_log_probs(prepared, batch, tokens, allowed)
+    assert torch.allclose(log_probs.detach()[mask], expected[mask], atol=1e-5)
+    loss.backward()
+    assert all(
+        torch.isfinite(p.grad).all() for p in prepared.model.parameters() if p.grad is not None
+    )
+
+
+def test_mixer_forces_the_reference_prefix_and_its_xent_is_finite(tmp_path, monkeypatch):
+    """MIXER (Ranzato et al. 2016): the first m − Δ tokens are the reference's and carry the
+    plain teacher-forcing cross-entropy — finite even for a token the decoding mask forbids
+    (summarisation's <unk>) — and the last Δ are sampled and carry the policy gradient."""
+    import seqil.algorithms.rl as rl
+
+    delta = 3
+    prepared, objective, batch = _objective(
+        "mixer", tmp_path / "m", "--mixer-delta-start", str(delta), "--dropout-rate", "0",
+        "--vocab-size", "60", "--reward", "rougeL", task="summarize",
+    )  # fmt: skip
+    tok = prepared.tokenizer
+    labels = batch["labels"]
+    refs = [[t for t in row if t >= 0][:-1] for row in labels.tolist()]
+    keep = torch.tensor([max(len(r) - delta, 0) for r in refs])
+    unk_forced = any(tok.unk_token_id in r[:k] for r, k in zip(refs, keep.tolist(), strict=True))
+    assert unk_forced  # the case under test: a forbidden token in the forced prefix
+    spy = _Spy(monkeypatch)
+    combined = []
+    original = rl.combined_loss
+
+    def record(rl_loss, ml, rl_weight, ml_weight):
+        combined.append(ml)
+        return original(rl_loss, ml, rl_weight, ml_weight)
+
+    monkeypatch.setattr(rl, "combined_loss", record)
+    loss, _ = objective.loss(prepared.model, dict(batch), batch["example_index"], 0)
+    assert torch.isfinite(loss)
+    (_, advantages, rl_mask), _ = spy.calls["policy_gradient_loss"][0]
+    (_, tokens, _), _ = spy.calls["masked_log_probs"][0]
+    positions = torch.arange(tokens.shape[1])[None, :]
+    lengths = (tokens != prepared.pad_id).sum(1)  # pad never sampled: EOS ends each row
+    live = positions < lengths[:, None]
+    forced = live & (positions < keep[:, None])
+    for b, ref in enumerate(refs):
+        k = int(keep[b])
+        assert tokens[b, :k].tolist() == ref[:k], b  # the forced reference prefix
+    assert torch.equal(rl_mask, live & ~forced)  # the policy gradient on the rest only
+    tails = [
+        (tokens[b, int(keep[b]) : int(lengths[b])].tolist(), ref[int(keep[b]) :])
+        for b, ref in enumerate(refs)
+    ]
+    assert any(sampled != tail + [tok.eos_token_id] for sampled, tail in tails)  # sampled
+    # The XENT term by hand: unmasked log-softmax at the forced positions.
+    model = prepared.model.eval()
+    start = torch.full((tokens.shape[0], 1), prepared.pad_id, dtype=torch.long)
+    with torch.no_grad():
+        logits = model(
+            input_ids=batch["input_ids"], attention_mask=batch["attention_mask"],
+            decoder_input_ids=torch.cat([start, tokens[:, :-1]], dim=1),
+        ).logits  # fmt: skip
+    log_probs = torch.log_softmax(logits.float(), -1).gather(2, tokens[..., None])[..., 0]
+    expected = -log_probs[forced].mean()
+    assert float(combined[0].detach()) == pytest.approx(float(expected), rel=1e-4)
+
+
 # ---------------------------------------------------------------------- tiny real runs
 def test_a_reward_for_one_tag_makes_the_policy_emit_it(tmp_path: Path, reward_module) -> None:
     _, train = get_algorithm("reinforce")
