@@ -421,7 +421,7 @@ class RLObjective:
             _, ref_log_probs = masked_log_probs(ref_logits, tokens, allowed)
             kl = kl_to_reference(log_probs, ref_log_probs, rl_positions)
             loss = loss + rl.kl_coef * kl
-            self.stats["kl"].append(float(kl))
+            self.stats["kl"].append(float(kl.detach()))
 
         stats = self.stats
         stats["reward"].append(float(rewards.mean()))

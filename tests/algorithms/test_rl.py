@@ -407,23 +407,68 @@ def test_a_nan_reward_stops_the_run(tmp_path: Path, reward_module, capsys) -> No
 
 
 @pytest.mark.parametrize("algo", ["reinforce", "scst", "mixed", "gnmt_mixed", "mixer", "bc_rl"])
-def test_every_rl_learner_runs_and_logs_its_statistics(algo: str, tmp_path: Path) -> None:
+def test_every_rl_learner_runs_and_logs_its_statistics(
+    algo: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import json
 
+    from seqil.algorithms.engine import prepare
+    from seqil.algorithms.rl import RLTrainer
     from seqil.cli.main import main
+    from seqil.models import load_model
 
+    logged: list[dict] = []
+    original_log = RLTrainer.log
+
+    def record(self, logs, *args, **kwargs):
+        original_log(self, logs, *args, **kwargs)
+        logged.append(dict(logs))
+
+    monkeypatch.setattr(RLTrainer, "log", record)
     out = tmp_path / algo
-    code = main(
-        ["train", "--algo", algo, "--task", "descramble", "--output-dir", str(out),
-         "--max-train-examples", "32", "--max-eval-examples", "8", "--max-steps", "2",
-         "--logging-steps", "2", "--disable-tqdm", "true", "--reward", "neg_oracle_loss",
-         "--kl-coef", "0.05"]
-    )  # fmt: skip
+    args = [
+        "--task", "descramble", "--output-dir", str(out), "--max-train-examples", "32",
+        "--max-eval-examples", "8", "--max-steps", "4", "--logging-steps", "2",
+        "--disable-tqdm", "true", "--reward", "neg_oracle_loss", "--kl-coef", "0.05",
+        "--learning-rate", "0.01", "--seed", "0",
+    ]  # fmt: skip
+    if algo == "mixer":
+        args += ["--mixer-delta-start", "3"]
+    code = main(["train", "--algo", algo, *args])
     assert code == 0
     metrics = json.loads((out / "metrics.json").read_text())
-    assert math.isfinite(metrics["final_reward"]) and metrics["train_steps"] == 2
+    assert math.isfinite(metrics["final_reward"]) and metrics["train_steps"] == 4
     saved = json.loads((out / "config.seqil.json").read_text())
     assert saved["algo"] == algo and saved["kl_coef"] == 0.05
+    # The statistics of the module docstring reach the Trainer's log, finite and sensible.
+    train_logs = [entry for entry in logged if "loss" in entry]
+    assert len(train_logs) == 2, logged  # steps 2 and 4
+    last = train_logs[-1]
+    for key in ("reward", "reward_std", "baseline", "advantage", "sample_length", "kl"):
+        assert key in last and math.isfinite(last[key]), (key, last)
+    assert last["reward"] <= 0.0  # − the oracle loss
+    assert last["reward"] == pytest.approx(last["reward/neg_oracle_loss"])
+    assert last["reward_std"] >= 0.0 and last["sample_length"] >= 1.0
+    # The policy moved away from the reference policy at step 0 (KL(π ‖ π_0) > 0 once the
+    # weights have changed; kl_coef = 0.05 made the learner keep π_0).
+    assert last["kl"] > 0.0, last
+    if algo in ("scst", "mixed", "bc_rl"):  # self-critical: b = r(greedy decode)
+        assert last["baseline"] == pytest.approx(last["greedy_reward"])
+    if algo == "gnmt_mixed":  # the batch mean
+        assert last["baseline"] == pytest.approx(last["reward"])
+    if algo == "mixer":
+        assert last["mixer_delta"] == 3.0
+    if algo == "bc_rl":
+        assert 0.0 < last["bc_step"] < 1.0  # RL and BC steps alternate
+    # The weights moved: the saved policy differs from the same seed's initial one.
+    config_class, _ = get_algorithm(algo)
+    initial = prepare(parse_config(config_class, args, algo=algo)).model
+    trained = load_model(str(out))
+    moved = [
+        not torch.equal(a, b)
+        for a, b in zip(initial.state_dict().values(), trained.state_dict().values(), strict=True)
+    ]
+    assert sum(moved) > len(moved) // 2, (sum(moved), len(moved))
 
 
 def test_the_readme_reward_example_is_a_valid_reward() -> None:

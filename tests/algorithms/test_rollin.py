@@ -50,26 +50,64 @@ def test_beta_one_is_the_expert(model, batch) -> None:
     assert out.from_expert[out.tokens != PAD].all()
 
 
-def test_mixing_per_state_and_per_roll(model, batch) -> None:
-    source, mask, refs, lengths = batch
-    oracle = get_oracle("hamming", eos_id=EOS)
-    kwargs = dict(max_length=9, eos_id=EOS, pad_id=PAD, beta=0.5)
-    g = torch.Generator().manual_seed(3)
-    state = roll_in(
-        model, source, mask, expert=OracleExpert(oracle, refs, lengths, EOS), generator=g, **kwargs
-    )
-    live = torch.arange(state.tokens.shape[1])[None, :] < state.lengths[:, None]
-    share = state.from_expert[live].float().mean()
-    assert 0.2 < share < 0.8  # per token, about half
-    g = torch.Generator().manual_seed(3)
-    roll = roll_in(
-        model, source, mask, expert=OracleExpert(oracle, refs, lengths, EOS), generator=g,
-        mixing="roll", **kwargs,
-    )  # fmt: skip
+def _binomial_ok(successes: int, n: int, p: float, sigmas: float = 4.0) -> bool:
+    """|k/n − p| within ``sigmas`` binomial standard deviations."""
+    return abs(successes / n - p) <= sigmas * (p * (1 - p) / n) ** 0.5
+
+
+def _check_actions(model, source, mask, refs, lengths, out) -> None:
+    """Expert-flagged tokens are the Hamming expert's action (the reference token, EOS past
+    its end); learner tokens are the model's greedy action on the rolled-in prefix."""
+    start = torch.full((source.shape[0], 1), PAD, dtype=torch.long)
+    with torch.no_grad():
+        logits = model(
+            input_ids=source, attention_mask=mask,
+            decoder_input_ids=torch.cat([start, out.tokens[:, :-1]], dim=1),
+        ).logits  # fmt: skip
     for row in range(source.shape[0]):
+        m = int(lengths[row])
+        for t in range(int(out.lengths[row])):
+            token = int(out.tokens[row, t])
+            if out.from_expert[row, t]:
+                assert token == (int(refs[row, t]) if t < m else EOS), (row, t)
+            else:  # the cached decode's argmax; allow float noise between the two passes
+                scores = logits[row, t]
+                assert float(scores.max() - scores[token]) < 1e-4, (row, t)
+
+
+def test_mixing_per_state_and_per_roll(model) -> None:
+    g = torch.Generator().manual_seed(11)
+    rows = 200
+    source = torch.randint(3, V, (rows, 7), generator=g)
+    mask = torch.ones_like(source)
+    refs = torch.randint(3, V, (rows, 5), generator=g)
+    lengths = torch.randint(1, 6, (rows,), generator=g)
+    oracle = get_oracle("hamming", eos_id=EOS)
+    beta = 0.3
+    kwargs = dict(max_length=9, eos_id=EOS, pad_id=PAD, beta=beta)
+    state = roll_in(
+        model, source, mask, expert=OracleExpert(oracle, refs, lengths, EOS),
+        generator=torch.Generator().manual_seed(3), **kwargs,
+    )  # fmt: skip
+    _check_actions(model, source, mask, refs, lengths, state)
+    live = torch.arange(state.tokens.shape[1])[None, :] < state.lengths[:, None]
+    flags = state.from_expert[live]
+    # Per token: each live action is the expert's with probability β.
+    assert flags.numel() > 500 and _binomial_ok(int(flags.sum()), flags.numel(), beta)
+    assert not state.from_expert[~live].any()
+    roll = roll_in(
+        model, source, mask, expert=OracleExpert(oracle, refs, lengths, EOS),
+        generator=torch.Generator().manual_seed(3), mixing="roll", **kwargs,
+    )  # fmt: skip
+    _check_actions(model, source, mask, refs, lengths, roll)
+    expert_rows = 0
+    for row in range(rows):
         n = int(roll.lengths[row])
         flags = roll.from_expert[row, :n]
         assert flags.all() or not flags.any()  # one policy per sequence
+        expert_rows += int(flags.all())
+    # Per roll: each sequence is the expert's with probability β.
+    assert _binomial_ok(expert_rows, rows, beta)
 
 
 def test_mask_and_forced_prefix(model, batch) -> None:
