@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 
 import pytest
+import yaml
 
 from seqil.algorithms import get_algorithm, list_algorithms
 from seqil.algorithms.config import parse_config
@@ -22,12 +24,16 @@ def test_every_task_has_a_config_per_algorithm() -> None:
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: f"{p.parent.parent.name}/{p.name}")
 def test_task_config_validates(path: Path, tmp_path: Path) -> None:
+    """Each YAML parses into its learner's config with every field as the file writes it."""
+    written = yaml.safe_load(path.read_text(encoding="utf-8"))
+    assert isinstance(written, dict) and written["task"] == path.parent.parent.name
     config_class, _ = get_algorithm(path.stem)
-    config = parse_config(
-        config_class, ["--output-dir", str(tmp_path)], yaml_file=str(path), algo=path.stem
-    )
-    assert config.task == path.parent.parent.name
-    assert config.algo == path.stem
+    args = ["--output-dir", str(tmp_path)]
+    config = parse_config(config_class, args, yaml_file=str(path))
+    assert config.algo == path.stem  # the learner's own default: no override sets it here
+    for key, value in written.items():
+        parsed = getattr(config, key)
+        assert (parsed.value if isinstance(parsed, Enum) else parsed) == value, key
 
 
 def test_command_line_overrides_yaml(tmp_path: Path) -> None:

@@ -84,18 +84,52 @@ def _brute_min(name: str, prefix: tuple[int, ...], reference: tuple[int, ...], t
     reference=st.lists(st.integers(1, 3), max_size=4),
 )
 def test_bound_direction(name: str, prefix: list[int], reference: list[int]) -> None:
-    """brute-force min ≤ Q̃ = loss of the claimed completion."""
+    """Q̃ is the BEST reference suffix, bounds brute force from above, and is exact where tight.
+
+    - Q̃(s, a) equals a plain loop min_σ ℓ(ŷ_<t · a · y*_{m−σ+1..m}) (so a search that
+      returns some suffix but not the best one fails), and the claimed suffix reaches it;
+    - brute force over all completions is ≤ Q̃ (the direction ``exact = False`` promises);
+    - in a state where Q̃ equals brute force for every action, the oracle's optimal set
+      (and whether outside tokens are optimal) is brute force's.
+    """
     oracle = _oracle(name)
     assert not oracle.exact
-    for token in [*sorted(set(reference)), OUTSIDE]:
-        approx = oracle.cost_to_go(prefix, reference, [token])[0]
+    m = len(reference)
+    suffixes = [reference[m - sigma :] for sigma in range(m + 1)]
+    tokens = [*sorted(set(reference)), OUTSIDE]
+    approx = dict(zip(tokens, oracle.cost_to_go(prefix, reference, tokens), strict=True))
+    brute: dict[int, float] = {}
+    for token in tokens:
+        best_suffix = min(oracle.loss(prefix + [token] + suffix, reference) for suffix in suffixes)
+        assert approx[token] == pytest.approx(best_suffix, abs=ATOL)
         claimed = oracle.claimed_suffix(prefix, reference, token)
-        assert claimed == reference[len(reference) - len(claimed) :]
-        assert approx == pytest.approx(oracle.loss(prefix + [token] + claimed, reference))
-        assert _brute_min(name, tuple(prefix), tuple(reference), token) <= approx + ATOL
+        assert claimed in suffixes
+        assert approx[token] == pytest.approx(oracle.loss(prefix + [token] + claimed, reference))
+        brute[token] = _brute_min(name, tuple(prefix), tuple(reference), token)
+        assert brute[token] <= approx[token] + ATOL
     # EOS is exact: the loss of stopping now.
     assert oracle.cost_to_go(prefix, reference, [0]) == [oracle.loss(prefix, reference)]
     assert oracle.claimed_suffix(prefix, reference, 0) == []
+    brute[0] = approx[0] = oracle.loss(prefix, reference)
+    if all(approx[a] <= brute[a] + ATOL for a in approx):
+        best = min(brute.values())
+        optimal = {a for a, value in brute.items() if value <= best + ATOL}
+        assert oracle.optimal_actions(prefix, reference) == optimal - {OUTSIDE}
+        assert oracle.other_is_optimal(prefix, reference) == (OUTSIDE in optimal)
+
+
+def test_gleu_bound_is_strict_off_the_reference_path() -> None:
+    """A hand case where no reference suffix is optimal, so Q̃ > Q* (the bound is real).
+
+    y* = [1, 2] (n-grams 1, 2, 12: three), state ε, token 2. GLEU = matches / max(hyp
+    n-grams, 3). The reference suffixes after 2: [2] → 1/3, [2, 2] → 1/3, [2, 1, 2] → (2 + 1)/6
+    = 1/2, so Q̃ = 1/2. But [2, 1] scores 2/3 (both unigrams, no bigram): Q* ≤ 1/3.
+    """
+    oracle = _oracle("gleu")
+    assert oracle.cost_to_go([], [1, 2], [2]) == [pytest.approx(0.5)]
+    assert oracle.claimed_suffix([], [1, 2], 2) == [1, 2]
+    assert oracle.loss([2, 1], [1, 2]) == pytest.approx(1 / 3)
+    assert _brute_min("gleu", (), (1, 2), 2) == pytest.approx(1 / 3)
 
 
 @pytest.mark.parametrize("name", APPROXIMATE)

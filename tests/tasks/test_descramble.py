@@ -184,14 +184,22 @@ def test_open_mask_and_length_cap() -> None:
 
 
 def test_mask_allows_the_oracle_and_metrics_work(trained) -> None:
+    """Roll out π* under the mask (mostly from a wrong first token); score what it produced.
+
+    The roll-out is optimal from its (wrong) start state, so its oracle loss is V* there,
+    and the metrics must see that output, not the reference (they used to score the
+    reference against itself).
+    """
     task, train, tok = trained
     oracle = task.oracle(tok)
     encoded = task.encode(train.select(range(15)), tok)
-    predictions, references = [], []
-    for row in encoded:
+    predictions, references, expected_tau, exact = [], [], [], []
+    for index, row in enumerate(encoded):
         source = torch.tensor([row["input_ids"]])
         reference = row["labels"][:-1]
-        prefix = [reference[-1]] if len(reference) > 1 else []  # start from a wrong token
+        # Most roll-outs start from a wrong token; every third one from the empty prefix.
+        prefix = [reference[-1]] if len(reference) > 1 and index % 3 else []
+        start = list(prefix)
         while True:
             mask = task.action_mask(source, torch.tensor([prefix], dtype=torch.long), tok)
             optimal = oracle.optimal_actions(prefix, reference)
@@ -201,11 +209,22 @@ def test_mask_allows_the_oracle_and_metrics_work(trained) -> None:
                 break
             prefix.append(action)
         assert Counter(prefix) == Counter(reference)
-        predictions.append(task.decode(reference, tok))
+        # Following π* from the start state reaches V*(start) = min_a Q*(start, a).
+        value = oracle.state_costs(start, reference).min_cost()
+        assert oracle.loss(prefix, reference) == pytest.approx(value)
+        n = len(reference)
+        # A permutation of the bag: τ = 1 − 4·D / (n(n − 1)), D = the oracle loss.
+        tau = 1 - 4 * oracle.loss(prefix, reference) / (n * (n - 1)) if n > 1 else 1.0
+        expected_tau.append(tau)
+        exact.append(prefix == reference)
+        predictions.append(task.decode(prefix, tok))
         references.append([task.decode(row["labels"], tok)])
+    # Only the roll-outs from the empty prefix are exact: the metrics see real errors.
+    assert sum(exact) == len(range(0, len(encoded), 3))
     scores = task.compute_metrics(predictions, references)
-    assert scores["exact_match"] == 1.0 and scores["kendall_tau"] == pytest.approx(1.0)
-    assert scores["bleu"] == pytest.approx(100.0)
+    assert scores["exact_match"] == pytest.approx(sum(exact) / len(exact))
+    assert scores["kendall_tau"] == pytest.approx(sum(expected_tau) / len(expected_tau))
+    assert 0 < scores["bleu"] < 100.0
 
 
 def test_bpe_keeps_the_bag_and_the_mask_follows_it() -> None:
