@@ -165,7 +165,9 @@ class _ContinueMask:
 
 class _GoldExpert:
     """The gold input of a state: the reference's token y_t when the task allows it after
-    the mixed prefix, else the oracle's action there (π*; an ``OracleExpert``)."""
+    the mixed prefix (or the prefix is still the reference's), else the oracle's action
+    there (π*; an ``OracleExpert``). Called as a roll-in's expert, ``next_actions(prefix,
+    lengths)`` -> [B]."""
 
     def __init__(
         self,
@@ -241,11 +243,15 @@ def mix_decoder_inputs(
     source = inputs["input_ids"]
     mask = _ContinueMask(prepared.action_mask(), references, content, eos)
     expert = _GoldExpert(mask, source, prepared.oracle, references, content, eos)
+    # The no-grad pass runs on the bare model: a DDP wrapper has no encoder / lm_head for
+    # the cached decode, and a gradient-free pass needs no synchronisation.
     if model_pass == "sequential":
-        tokens, from_gold = _sequential(model, inputs, prepared, mask, expert, epsilon, generator)
+        tokens, from_gold = _sequential(
+            unwrapped, inputs, prepared, mask, expert, epsilon, generator
+        )
     else:
         tokens, from_gold = _parallel(
-            model, inputs, gold_inputs, mask, expert, epsilon, generator, width
+            unwrapped, inputs, gold_inputs, mask, expert, epsilon, generator, width
         )
     tokens, from_gold = tokens.to(device), from_gold.to(device)
     steps = min(tokens.shape[1], labels.shape[1])
