@@ -4,7 +4,12 @@
   target: the first reference summary; references: every reference (SciTLDR has several).
 - Oracle: ROUGE-L (exact, sentence-level LCS against one reference). Metrics: ``rouge1``,
   ``rouge2``, ``rougeL``, ``rougeLsum``.
-- Action mask: every token except pad and ``<unk>`` (EOS at any step).
+- Action mask: every token except pad and ``<unk>`` (EOS at any step). With the option
+  ``no_repeat_ngram_size = n > 0`` it also forbids every token that would complete an n-gram
+  already in the prefix (transformers' ``no_repeat_ngram_size`` rule; Paulus et al. 2018,
+  §2.5, block repeated trigrams at test time) — part of the task's action constraint, so
+  greedy and sampled roll-ins, beam search and the teacher-forced / free-running errors all
+  block the same tokens. EOS is never blocked.
 
 The text is kept exactly as the data has it (case, punctuation). The word-level tokenizer
 splits punctuation off words before the word model (``"learning."`` is ``learning`` + ``.``)
@@ -98,8 +103,19 @@ class SummarizeOptions(TaskOptions):
         metadata={"help": "test share of the embedded default sample (count or fraction)"},
     )
 
+    no_repeat_ngram_size: int = field(
+        default=0,
+        metadata={
+            "help": "n-gram blocking in the action mask: no token that would complete an "
+            "n-gram already in the output (0: off; EOS is never blocked)"
+        },
+    )
+
     def __post_init__(self) -> None:
         super().__post_init__()
+        n = self.no_repeat_ngram_size
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise SeqilError(f"no_repeat_ngram_size must be an int >= 0 (0: off), got {n!r}")
         for name in ("dev_size", "test_size"):
             resolve_size(getattr(self, name), 100, name)
         for name in ("source_field", "target_field"):
@@ -275,8 +291,56 @@ class SummarizeTask(Task):
         row = self._cached_row("summarize", tokenizer, vocab, input_ids.device, build)
         batch = input_ids.shape[0]
         allowed = row.expand(batch, vocab).clone()
+        n = self.options.no_repeat_ngram_size
+        if n > 0:
+            # EOS may be marked here (a finished prefix); the caller overwrites its column.
+            block_repeated_ngrams_(allowed, prefix, n, int(tokenizer.pad_token_id))
         always = torch.ones(batch, dtype=torch.bool, device=input_ids.device)
         return allowed, always, ~always
+
+
+def block_repeated_ngrams_(
+    allowed: torch.Tensor, prefix: torch.Tensor, n: int, pad_id: int
+) -> torch.Tensor:
+    """Set ``allowed[b, a] = False`` for each token a that would complete an n-gram already
+    in row b of the prefix — the rule of transformers' ``no_repeat_ngram_size`` — in place,
+    vectorised over the batch; returns ``allowed``.
+
+    Args:
+        allowed: ``[B, V]`` bool, written in place.
+        prefix: ``[B, t]`` the tokens so far; pad ids anywhere in a row are ignored (the row
+            is read as its non-pad tokens in order), as :meth:`Task.action_mask` ignores them.
+        n: the n-gram size (≥ 1; n = 1 blocks every token already output).
+        pad_id: the pad id. Prefix ids outside ``[0, V)`` are never written.
+
+    For the real tokens c_1..c_L of a row, token a is blocked when (c_{L-n+2}, …, c_L, a)
+    equals some (c_j, …, c_{j+n-1}) with 1 ≤ j ≤ L − n + 1. O(B · t · n) per call and a
+    fixed number of tensor ops, no Python loop over rows: the real tokens are moved to the
+    right end of each row (a stable sort on "is real"), every window of n tokens is compared
+    with the last n − 1 (``unfold``), and the tokens following the matching windows are
+    written False (a sparse write, not a second [B, V] mask).
+    """
+    import torch
+
+    width = prefix.shape[1]
+    if n < 1 or width < n:
+        return allowed
+    real = prefix != pad_id
+    # Pads first, real tokens after them in their order: row b's L_b real tokens end the row.
+    order = torch.sort(real.to(torch.uint8), dim=1, stable=True).indices
+    tokens = prefix.gather(1, order)
+    windows = tokens.unfold(1, n, 1)  # [B, W, n], W = width - n + 1; window j: j..j+n-1
+    starts = torch.arange(width - n + 1, device=prefix.device)
+    # Window j holds real tokens only iff it starts at or after the row's first real token.
+    hit = starts[None, :] >= width - real.sum(dim=1, keepdim=True)
+    if n > 1:
+        suffix = tokens[:, width - n + 1 :]  # [B, n-1] the last n - 1 tokens
+        hit &= (windows[..., :-1] == suffix[:, None, :]).all(dim=-1)
+    rows, columns = hit.nonzero(as_tuple=True)
+    following = windows[rows, columns, n - 1]
+    inside = (following >= 0) & (following < allowed.shape[1])
+    allowed[rows[inside], following[inside]] = False
+    return allowed
 
 
 def _maybe_json_list(cell: str) -> Any:
