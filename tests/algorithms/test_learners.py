@@ -51,24 +51,80 @@ def untrained() -> dict[str, dict[str, float]]:
     return scores
 
 
+@pytest.fixture(scope="module")
+def trivial() -> dict[str, float]:
+    """The dev scores of the trivial policies a learner must beat, and the dev set's
+    free-running state count (for a binomial bound on an error rate's noise).
+
+    - ``copy_tau``: descrambling by copying the source order, token Kendall τ (about 0.07
+      here: the scrambled order is not independent of the reference's);
+    - ``all_o_f1``: NER by tagging every token ``O``, span F1 (0: it finds no entity, while
+      its token accuracy, 0.71, beats an untrained policy's).
+    """
+    config = _config("bc", "descramble", Path("unused"))
+    prepared = prepare(config)
+    eos, pad = prepared.eos_id, prepared.pad_id
+    refs = [strip_reference(x, eos, pad) for x in prepared.eval["labels"]]
+    copies = [strip_reference(x, eos, pad) for x in prepared.eval["input_ids"]]
+    taus = prepared.task.token_scores(copies, refs)["token_kendall_tau"]
+    out = {
+        "copy_tau": sum(taus) / len(taus),
+        # Bag-constrained outputs have the reference's length: its tokens plus the stop.
+        "descramble_states": float(sum(len(r) + 1 for r in refs)),
+    }
+    ner = prepare(_config("bc", "ner", Path("unused")))
+    outside = ner.tokenizer.convert_tokens_to_ids("O")
+    refs = [strip_reference(x, ner.eos_id, ner.pad_id) for x in ner.eval["labels"]]
+    predictions = [ner.task.decode([outside] * len(r), ner.tokenizer) for r in refs]
+    references = [list(r) for r in ner.eval_raw["references"]]
+    out["all_o_f1"] = ner.task.compute_metrics(predictions, references)["span_f1"]
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """``trained(algo, task)`` -> (dev metrics, run folder), each run trained once a module
+    (DAgger's test compares with BC's run)."""
+    cache: dict[tuple[str, str], tuple[dict[str, float], Path]] = {}
+
+    def run(algo: str, task: str) -> tuple[dict[str, float], Path]:
+        if (algo, task) not in cache:
+            out = tmp_path_factory.mktemp(f"{task}-{algo}")
+            cache[algo, task] = (get_algorithm(algo)[1](_config(algo, task, out)), out)
+        return cache[algo, task]
+
+    return run
+
+
 @pytest.mark.parametrize("algo", ["bc", "dagger", "scheduled_sampling", "aggrevate"])
-def test_learner_improves_descrambling(algo: str, tmp_path: Path, untrained) -> None:
-    _, train = get_algorithm(algo)
-    metrics = train(_config(algo, "descramble", tmp_path / algo))
+def test_learner_improves_descrambling(algo: str, untrained, trivial, trained) -> None:
+    """Beats the untrained policy AND copying the source order (token τ on the encoded
+    reference: the text τ charges ``<unk>`` and truncation); DAgger's free-running error is
+    not worse than BC's beyond noise (measured: BC τ 0.24, DAgger 0.22, AggreVaTe 0.24,
+    scheduled sampling 0.16, copy 0.07; free-running error 0.61 for BC and DAgger)."""
+    metrics, out = trained(algo, "descramble")
     before = untrained["descramble"]
     assert metrics["oracle_loss"] < before["oracle_loss"]
     assert metrics["kendall_tau"] > before["kendall_tau"]
-    saved = json.loads((tmp_path / algo / "metrics.json").read_text())
+    assert metrics["token_kendall_tau"] > trivial["copy_tau"] + 0.05
+    if algo == "dagger":
+        bc = trained("bc", "descramble")[0]["fr_error"]
+        # Two error rates over the same n states: 2σ of their difference, unpaired (wider).
+        noise = 2 * (2 * bc * (1 - bc) / trivial["descramble_states"]) ** 0.5
+        assert metrics["fr_error"] <= bc + noise
+    saved = json.loads((out / "metrics.json").read_text())
     assert saved["kendall_tau"] == metrics["kendall_tau"]
-    assert (tmp_path / algo / "config.seqil.json").exists()
-    assert (tmp_path / algo / "model.safetensors").exists()
+    assert (out / "config.seqil.json").exists()
+    assert (out / "model.safetensors").exists()
 
 
 @pytest.mark.parametrize("algo", ["bc", "dagger"])
-def test_learner_improves_ner(algo: str, tmp_path: Path, untrained) -> None:
-    _, train = get_algorithm(algo)
-    metrics = train(_config(algo, "ner", tmp_path / algo))
+def test_learner_improves_ner(algo: str, untrained, trivial, trained) -> None:
+    """Span F1 above a floor and above the all-``O`` policy's (0), not token accuracy alone,
+    which all-``O`` wins against an untrained policy (measured: BC 0.62, DAgger 0.62)."""
+    metrics, _ = trained(algo, "ner")
     assert metrics["token_accuracy"] > untrained["ner"]["token_accuracy"]
+    assert metrics["span_f1"] > max(0.4, trivial["all_o_f1"] + 0.3)
 
 
 def test_dagger_labels_are_the_oracles(tmp_path: Path) -> None:
@@ -179,9 +235,59 @@ def test_dagger_resume_reproduces_the_uninterrupted_run(
         assert torch.equal(a[key], b[key]), key
 
 
-@pytest.mark.parametrize("rollout", ["expert", "mixture"])
+def _expert_completion(prefix: list[int], token: int, reference: list[int], eos: int) -> list[int]:
+    """The Kendall-τ expert's completion of prefix + token, by its definition: the reference
+    positions not yet matched (the k-th occurrence of a word matches its k-th occurrence in
+    the reference), emitted in reference order. EOS: stop with the prefix."""
+    if token == eos:
+        return list(prefix)
+    hypothesis = [*prefix, token]
+    used: dict[int, int] = {}
+    for word in hypothesis:
+        used[word] = used.get(word, 0) + 1
+    seen: dict[int, int] = {}
+    suffix = []
+    for word in reference:
+        seen[word] = seen.get(word, 0) + 1
+        if seen[word] > used.get(word, 0):
+            suffix.append(word)
+    return hypothesis + suffix
+
+
+@torch.no_grad()
+def _greedy_completion(prepared, model, source: list[int], forced: list[int]) -> list[int]:
+    """The learner's masked greedy completion of ``forced``, one full forward pass a step
+    (no KV cache: an implementation independent of ``roll_in``'s)."""
+    eos, pad = prepared.eos_id, prepared.pad_id
+    start = model.config.decoder_start_token_id
+    start = pad if start is None else int(start)
+    mask = prepared.action_mask()
+    src = torch.tensor([source])
+    tokens = list(forced)
+    while (not tokens or tokens[-1] != eos) and len(tokens) < prepared.task.max_target_length:
+        logits = model(
+            input_ids=src, attention_mask=torch.ones_like(src),
+            decoder_input_ids=torch.tensor([[start, *tokens]]),
+        ).logits[0, -1]  # fmt: skip
+        allowed = mask(src, torch.tensor([tokens], dtype=torch.long))[0, : logits.shape[0]]
+        tokens.append(int(logits.masked_fill(~allowed, float("-inf")).argmax()))
+    return tokens[:-1] if tokens and tokens[-1] == eos else tokens
+
+
+@pytest.mark.parametrize("rollout", ["expert", "learner", "mixture"])
 def test_lols_labels_one_step_with_rollout_costs(rollout: str, tmp_path: Path) -> None:
+    """Each LOLS example's costs are the oracle's loss of the candidates' completed sequences.
+
+    The completions are rebuilt here, independently of ``rollout_costs``: the expert's from
+    the oracle's definition (checked optimal by brute force where the rest is short), the
+    learner's by a step-by-step greedy decode with the policy that collected round 1 (the
+    one trained in round 0); a mixture's cost is one of the two, and both occur.
+    """
+    import itertools
+
     from datasets import load_from_disk
+
+    from seqil.models import load_model
 
     config = _config(
         "aggrevate", "descramble", tmp_path / "lols", "--cost-estimate", "rollout",
@@ -192,9 +298,13 @@ def test_lols_labels_one_step_with_rollout_costs(rollout: str, tmp_path: Path) -
     metrics = train(config)
     assert metrics["train_steps"] == 4
     prepared = prepare(config)
+    oracle, eos, pad = prepared.oracle, prepared.eos_id, prepared.pad_id
+    collector = load_model(str(tmp_path / "lols" / "rounds" / "round-000" / "model")).eval()
     by_source = {tuple(r["input_ids"]): r["labels"] for r in prepared.train}
     data = load_from_disk(str(tmp_path / "lols" / "rounds" / "round-001" / "data"))
-    for row in data:
+    sources = {"expert": 0, "learner": 0}  # mixture costs that only one policy explains
+    brute_forced = differ = 0
+    for row in data.select(range(16)):
         labelled = [x for x in row["labels"] if x != -100]
         assert len(labelled) == 1 and row["labels"][-1] == labelled[0]
         candidates = row["cost_ref_tokens"]
@@ -202,11 +312,37 @@ def test_lols_labels_one_step_with_rollout_costs(rollout: str, tmp_path: Path) -
         t = len(row["labels"]) - 1
         costs = row["cost_ref"][t * 4 : (t + 1) * 4]
         assert labelled[0] == candidates[costs.index(min(costs))]
-        if rollout == "expert":  # the expert's completion is exact: costs are Q*
-            reference = strip_reference(by_source[tuple(row["input_ids"])], 1, 0)
-            prefix = row["decoder_input_ids"][1 : t + 1]
-            q = prepared.oracle.cost_to_go(prefix, reference, candidates)
-            assert costs == pytest.approx(q)
+        reference = strip_reference(by_source[tuple(row["input_ids"])], eos, pad)
+        prefix = row["decoder_input_ids"][1 : t + 1]
+        for token, cost in zip(candidates, costs, strict=True):
+            expert = _expert_completion(prefix, token, reference, eos)
+            expert_cost = oracle.loss(expert, reference)
+            rest = len(expert) - t - 1
+            if token != eos and 0 < rest <= 5:  # no completion of prefix + token is better
+                best = min(
+                    oracle.loss([*prefix, token, *p], reference)
+                    for p in itertools.permutations(expert[t + 1 :])
+                )
+                assert expert_cost == best
+                brute_forced += 1
+            if rollout == "expert":
+                assert cost == pytest.approx(expert_cost)
+                continue
+            forced = [*prefix, token]
+            learner = _greedy_completion(prepared, collector, row["input_ids"], forced)
+            learner_cost = oracle.loss(learner, reference)
+            differ += expert_cost != learner_cost
+            if rollout == "learner":
+                assert cost == pytest.approx(learner_cost), (prefix, token, learner)
+                continue
+            assert cost in (pytest.approx(expert_cost), pytest.approx(learner_cost))
+            if expert_cost != learner_cost:
+                sources["expert" if cost == pytest.approx(expert_cost) else "learner"] += 1
+    assert brute_forced > 0
+    if rollout != "expert":  # the learner's completions are not the expert's: a real check
+        assert differ > 0
+    if rollout == "mixture":
+        assert sources["expert"] > 0 and sources["learner"] > 0
 
 
 def test_train_cli_saves_a_loadable_run(tmp_path: Path) -> None:
