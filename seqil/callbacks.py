@@ -257,7 +257,8 @@ class DAggerCallback(TrainerCallback):
         beta: β_i of round i = 1, 2, …: a number or a function of i (default 0.5^i).
         examples_per_round: inputs rolled in per round (default: every reference input).
         mixing: ``state`` or ``roll``; sample: sampled instead of greedy roll-ins.
-        seed: the roll-ins' random source (round i uses seed + i).
+        seed: the roll-ins' random source (round i's streams are ``round_seed(seed, i, …)``:
+            never shared with another seed's rounds).
     """
 
     def __init__(
@@ -306,18 +307,20 @@ class DAggerCallback(TrainerCallback):
     def collect_round(self, model: Any, args: Any) -> int:
         """One DAgger round now: roll in, label, aggregate. Returns the round number."""
         from seqil.algorithms.collect import collect
+        from seqil.algorithms.rounds import round_seed
 
         round_index = self.dataset.rounds + 1
         inputs = self.dataset.references
         if self.examples_per_round is not None and self.examples_per_round < len(inputs):
-            generator = torch.Generator().manual_seed(self.seed + round_index)
+            generator = torch.Generator().manual_seed(round_seed(self.seed, round_index, "inputs"))
             chosen = torch.randperm(len(inputs), generator=generator)[: self.examples_per_round]
             inputs = inputs.select(sorted(chosen.tolist()))
         prepared = _prepared(self.task, self.tokenizer, model, args)
         beta = self.beta_of(round_index)
         collected = collect(
             prepared, inputs.select_columns(["input_ids", "labels"]), beta=beta,
-            mixing=self.mixing, sample=self.sample, seed=self.seed + round_index,
+            mixing=self.mixing, sample=self.sample,
+            seed=round_seed(self.seed, round_index, "collect"),
             desc=f"DAgger round {round_index}",
         )  # fmt: skip
         self.dataset.add_round(collected)

@@ -241,3 +241,33 @@ def test_rl_loss_callback_in_a_plain_script(tmp_path, monkeypatch) -> None:
         RLLossCallback(task, tok).attach(Seq2SeqTrainer(model=model, args=args))
     with pytest.raises(SeqilError, match="unknown RL option"):
         RLLossCallback(task, tok, rewardz="rougeL")
+
+
+def test_dagger_callback_rounds_never_share_a_seed_stream(monkeypatch) -> None:
+    """Round i of seed s and round j of seed s' draw different streams whenever (s, i) ≠
+    (s', j) — with seed + i, round 2 of seed 0 replayed round 1 of seed 1."""
+    import seqil.algorithms.collect as collect_module
+    from seqil.callbacks import AggregatedDataset, DAggerCallback
+
+    task = get_task("ner")
+    train = task.load(split="train").select(range(16))
+    tok = task.build_tokenizer(train)
+    model = build_default_model(len(tok), pad_id=tok.pad_token_id, eos_id=tok.eos_token_id)
+    args = Seq2SeqTrainingArguments(output_dir="unused", report_to=[], use_cpu=True)
+    seeds: dict[tuple[int, int], int] = {}
+    subsets: dict[tuple[int, int], tuple] = {}
+
+    def fake_collect(prepared, inputs, *, seed, **kwargs):
+        calls.append((seed, tuple(tuple(x) for x in inputs["input_ids"])))
+        return inputs.select(range(0))  # an empty round: nothing to train here
+
+    monkeypatch.setattr(collect_module, "collect", fake_collect)
+    for seed in (0, 1, 2):
+        dataset = AggregatedDataset(task.encode(train, tok), start_id=tok.pad_token_id)
+        callback = DAggerCallback(task, tok, dataset, examples_per_round=8, seed=seed)
+        for _ in range(3):
+            calls: list[tuple[int, tuple]] = []
+            round_index = callback.collect_round(model, args)
+            seeds[seed, round_index], subsets[seed, round_index] = calls[0]
+    assert len(set(seeds.values())) == len(seeds) == 9
+    assert len(set(subsets.values())) == len(subsets)
