@@ -66,7 +66,8 @@ class RLConfig(ImitationConfig):
         default="neg_oracle_loss",
         metadata={
             "help": "reward(s): a built-in name (rouge1, rouge2, rougeL, gleu, bleu, chrf, "
-            "span_f1, neg_oracle_loss, …) or module:function (TRL signature), several as "
+            "span_f1, span_margin (NER: TP − ½(FP + FN) per sentence, aligned with corpus "
+            "F1), neg_oracle_loss, …) or module:function (TRL signature), several as "
             "'rougeL:0.7,gleu:0.3'"
         },
     )
