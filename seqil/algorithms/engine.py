@@ -2,8 +2,10 @@
 
 A trajectory of T states is ONE training example (DESIGN.md §3): its decoder inputs are the
 roll-in shifted right and its labels are the oracle's action at every position (a hard
-target), or, for cost-sensitive learners, a distribution ∝ exp(−Q*/τ) built from the
-oracle's compact cost table (a soft target). One forward/backward pass trains all T states.
+target), or, for cost-sensitive learners, a distribution ∝ exp(−Q*/τ) over the state's
+allowed actions, built from the oracle's compact cost table and the task's action mask (a
+soft target; τ in units of the state's smallest cost gap). One forward/backward pass trains
+all T states.
 
 ``prepare`` turns a config into the task, tokenizer, policy and encoded splits;
 ``ImitationTrainer`` adds the soft-target loss and optional per-step hooks to the Trainer;
@@ -285,6 +287,58 @@ SOFT_TEMPERATURE = 0.2
 COST_GAP_RTOL = 1e-5
 
 
+@dataclass(frozen=True)
+class StateActions:
+    """The allowed actions of every state of a training batch [B, T], in one of two forms.
+
+    - candidates (the task has a small fixed set per source, ``Task.action_candidates``:
+      NER's tags, a descrambling bag): ``ids`` [B, W], each id at most once per row (padding
+      is never allowed), and ``ok`` [B, T, W] bool — no V-sized tensor at all;
+    - dense (any other task): ``mask`` [B, T, V] bool.
+    """
+
+    mask: torch.Tensor | None = None
+    ids: torch.Tensor | None = None
+    ok: torch.Tensor | None = None
+
+    def dense(self, vocab: int) -> torch.Tensor:
+        """[B, T, vocab] bool."""
+        if self.mask is not None:
+            return self.mask[..., :vocab]
+        assert self.ids is not None and self.ok is not None
+        batch, steps, _ = self.ok.shape
+        # A spare column takes ids past ``vocab`` (never the case for a task's candidates).
+        out = torch.zeros(batch, steps, vocab + 1, dtype=torch.bool, device=self.ok.device)
+        index = self.ids.clamp(max=vocab)[:, None, :].expand(batch, steps, -1)
+        out.scatter_(2, index, self.ok)  # repeats (padding) are never allowed
+        return out[..., :vocab]
+
+
+def rollin_state_actions(
+    actions: Any,
+    input_ids: torch.Tensor,
+    decoder_input_ids: torch.Tensor,
+    steps: int,
+    vocab: int,
+) -> StateActions:
+    """The task's allowed actions at every state of a training batch (``StateActions``).
+
+    A collected trajectory's decoder inputs are [start] + roll-in (``collect``, LOLS), so
+    state t is the prefix ``decoder_input_ids[:, 1 : t + 1]``: the start token is dropped (it
+    is EOS for BART, which a task's mask would read as a finished output). Padding in the
+    prefix is ignored by the masks, so rows shorter than the batch are fine. The candidate
+    form where the task has one (as ``masked_argmax``), else ``state_masks``.
+    """
+    from seqil.algorithms.rollin import CandidateActions
+
+    source, prefixes = input_ids.cpu(), decoder_input_ids[:, 1:].cpu()
+    candidates = actions.candidates(source) if isinstance(actions, CandidateActions) else None
+    if candidates is None:
+        return StateActions(mask=state_masks(actions, source, prefixes, steps, vocab))
+    ok = [actions.candidate_mask(source, prefixes[:, :t], candidates) for t in range(steps)]
+    return StateActions(ids=candidates, ok=torch.stack(ok, dim=1))
+
+
 def rollin_state_masks(
     actions: Any,
     input_ids: torch.Tensor,
@@ -292,14 +346,8 @@ def rollin_state_masks(
     steps: int,
     vocab: int,
 ) -> torch.Tensor:
-    """[B, steps, vocab] bool: the task's allowed actions at every state of a training batch.
-
-    A collected trajectory's decoder inputs are [start] + roll-in (``collect``, LOLS), so
-    state t is the prefix ``decoder_input_ids[:, 1 : t + 1]``: the start token is dropped (it
-    is EOS for BART, which a task's mask would read as a finished output). Padding in the
-    prefix is ignored by the masks, so rows shorter than the batch are fine.
-    """
-    return state_masks(actions, input_ids, decoder_input_ids[:, 1:], steps, vocab)
+    """[B, steps, vocab] bool: ``rollin_state_actions`` as a dense mask."""
+    return rollin_state_actions(actions, input_ids, decoder_input_ids, steps, vocab).dense(vocab)
 
 
 def _gap_scaled_logits(
@@ -329,7 +377,7 @@ def soft_targets(
     vocab_size: int,
     eos_id: int,
     temperature: float,
-    allowed: torch.Tensor,
+    allowed: torch.Tensor | StateActions,
 ) -> torch.Tensor:
     """Target p(a | s_t) ∝ exp(−(Q*(s_t, a) − min Q*) / (τ · gap_t)) on the allowed actions.
 
@@ -351,10 +399,12 @@ def soft_targets(
         ref_tokens: [B, M] reference ids (−1 for padding).
         ref_costs: [B, T, M] Q* of appending each reference token (inf for padding).
         other_cost: [B, T] Q* of any token outside the reference; eos_cost: [B, T].
-        allowed: [B, T, V] bool, the task's allowed actions per state (``state_masks``).
+        allowed: the allowed actions per state, [B, T, V] bool or ``StateActions``.
     Returns:
         [B, T] rows of [V] probabilities; rows with no allowed finite-cost action are 0.
     """
+    if isinstance(allowed, StateActions):
+        allowed = allowed.dense(vocab_size)
     batch, steps, _ = ref_costs.shape
     # A spare column V takes the padding; repeated tokens carry equal costs (amin of equals).
     dense = other_cost[:, :, None].expand(batch, steps, vocab_size + 1).clone()
@@ -390,7 +440,7 @@ def cost_sensitive_loss(
     eos_id: int,
     temperature: float,
     positions: torch.Tensor,
-    allowed: torch.Tensor,
+    allowed: torch.Tensor | StateActions,
 ) -> torch.Tensor:
     """−Σ_a p(a | s) log π(a | s) with p the ``soft_targets`` distribution (allowed actions
     only, τ in units of the state's smallest cost gap), without materialising p over V.
@@ -398,39 +448,59 @@ def cost_sensitive_loss(
     Equal to ``soft_cross_entropy(logits, soft_targets(..., allowed))`` in value and gradient
     (tested), but Q* takes one value per distinct reference token, one for EOS and one
     shared by the other allowed tokens, so the expectation splits into those three groups;
-    the "other" group needs only Σ_{a allowed} log π(a). π is the full softmax (the
-    disallowed tokens' probability is pushed down too). The gradient is the cross-entropy
-    one, π − p, written in one dense pass (``_SoftTargetNLL``), so the loss costs about what
-    cross-entropy costs: no [B, T, V] autograd graph, one masked sum over V more.
+    the "other" group needs only Σ_{a allowed} log π(a): a gather over the candidates when
+    ``allowed`` is in candidate form, one masked sum over V when dense. π is the full
+    softmax (the disallowed tokens' probability is pushed down too). The gradient is the
+    cross-entropy one, π − p, written in one dense pass (``_SoftTargetNLL``), so the loss
+    costs about what cross-entropy costs: no [B, T, V] autograd graph.
 
     Args:
         logits: [B, T, V]; ref_tokens: [B, M] (−1 padding); ref_costs: [B, T, M];
         other_cost, eos_cost: [B, T]; positions: [B, T] bool, the states to train;
-        allowed: [B, T, V] bool, the task's allowed actions per state.
+        allowed: the allowed actions per state, [B, T, V] bool or ``StateActions``.
     """
     batch, steps, vocab = logits.shape
     width = ref_tokens.shape[1]
-    allowed = allowed[..., :vocab].to(logits.device)
+    device = logits.device
+    if isinstance(allowed, torch.Tensor):
+        allowed = StateActions(mask=allowed)
     # Each distinct reference token once: drop padding, EOS and repeats.
     same = ref_tokens[:, :, None] == ref_tokens[:, None, :]
-    earlier = torch.ones(width, width, dtype=torch.bool, device=logits.device).tril(-1)
+    earlier = torch.ones(width, width, dtype=torch.bool, device=device).tril(-1)
     first = (ref_tokens >= 0) & (ref_tokens != eos_id) & ~(same & earlier).any(-1)
     index = ref_tokens.clamp(min=0)[:, None, :].expand(batch, steps, width)
+    if allowed.mask is not None:  # dense: one float mask, used by the forward and backward
+        mask = allowed.mask[..., :vocab].to(device)
+        # Through uint8: a bool → float cast is a third slower on CPUs.
+        mask = (mask.view(torch.uint8) if mask.dtype == torch.bool else mask).float()
+        candidate_index = candidate_ok = None
+        ref_allowed = mask.gather(2, index) > 0
+        eos_ok = mask[..., eos_id] > 0
+        n_allowed = mask.sum(-1)
+    else:  # candidates: [B, T, W] only
+        assert allowed.ids is not None and allowed.ok is not None
+        mask = None
+        ids = allowed.ids.to(device)
+        candidate_ok = allowed.ok.to(device=device, dtype=torch.float)
+        candidate_index = ids[:, None, :].expand(batch, steps, ids.shape[1])
+        match = (ref_tokens[:, :, None] == ids[:, None, :]).float()  # [B, M, W]
+        ref_allowed = torch.bmm(candidate_ok, match.transpose(1, 2)) > 0  # [B, T, M]
+        eos_ok = (candidate_ok * (ids == eos_id)[:, None, :]).sum(-1) > 0
+        n_allowed = candidate_ok.sum(-1)
     # The groups, each restricted to the allowed actions (inf: no such allowed action).
-    ref_ok = first[:, None, :] & allowed.gather(2, index)  # [B, T, M]
-    eos_ok = allowed[..., eos_id]
-    n_other = allowed.sum(-1) - ref_ok.sum(-1) - eos_ok.long()  # [B, T]
+    ref_ok = first[:, None, :] & ref_allowed  # [B, T, M]
+    n_other = n_allowed - ref_ok.sum(-1) - eos_ok.float()  # [B, T]
     inf = float("inf")
     costs = ref_costs.float().masked_fill(~ref_ok, inf)
     eos = eos_cost.float().masked_fill(~eos_ok, inf)
-    other = other_cost.float().masked_fill(n_other <= 0, inf)
+    other = other_cost.float().masked_fill(n_other < 0.5, inf)
     # The same scaling as soft_targets over the M + 2 distinct values.
     values = torch.cat([costs, eos[..., None], other[..., None]], dim=-1)
     scaled, _ = _gap_scaled_logits(values, temperature)
     finite = torch.isfinite(scaled).any(-1)
     weights = torch.exp(scaled)  # exp(−inf) = 0: not an allowed action
     w_ref, w_eos, w_other = weights[..., :width], weights[..., width], weights[..., width + 1]
-    z = w_ref.sum(-1) + w_eos + n_other.float() * w_other
+    z = w_ref.sum(-1) + w_eos + n_other * w_other
     train = positions & finite & (z > 0)
     # Each trained state weighs 1 / (number of trained states): the mean over states.
     state_weight = train.float() / train.sum().clamp(min=1)
@@ -443,7 +513,10 @@ def cost_sensitive_loss(
         w_other / z,
         ref_ok,
         eos_ok,
-        allowed,
+        n_allowed,
+        mask,
+        candidate_index,
+        candidate_ok,
         eos_id,
         state_weight,
     )
@@ -455,9 +528,10 @@ class _SoftTargetNLL(torch.autograd.Function):
 
     p_s is p_other on every allowed token except the allowed distinct reference tokens
     (``ref_ok``), which take p_ref, and EOS (where allowed), which takes p_eos; it is 0 on
-    every disallowed token; Σ_a p_s(a) is 1 on trained states. Autograd over the grouped
-    expression would build one [B, T, V] gradient per term (gather, sum, log-softmax) and
-    add them; this builds one.
+    every disallowed token; Σ_a p_s(a) is 1 on trained states. The allowed set is a float
+    ``mask`` [B, T, V] or candidates (``candidate_index`` [B, T, W], ``candidate_ok``).
+    Autograd over the grouped expression would build one [B, T, V] gradient per term
+    (gather, sum, log-softmax) and add them; this builds one.
     """
 
     @staticmethod
@@ -470,7 +544,10 @@ class _SoftTargetNLL(torch.autograd.Function):
         p_other: torch.Tensor,  # [B, T], 0 where no other token is allowed
         ref_ok: torch.Tensor,  # [B, T, M] bool: a distinct, allowed reference token
         eos_ok: torch.Tensor,  # [B, T] bool: EOS allowed
-        allowed: torch.Tensor,  # [B, T, V] bool
+        n_allowed: torch.Tensor,  # [B, T] float: number of allowed actions
+        mask: torch.Tensor | None,  # [B, T, V] float 0/1, or None with candidates
+        candidate_index: torch.Tensor | None,  # [B, T, W] candidate ids
+        candidate_ok: torch.Tensor | None,  # [B, T, W] float 0/1
         eos_id: int,
         state_weight: torch.Tensor,  # [B, T]
     ) -> torch.Tensor:
@@ -478,30 +555,40 @@ class _SoftTargetNLL(torch.autograd.Function):
         lse = torch.logsumexp(work, dim=-1)  # [B, T]
         lp_ref = work.gather(2, index) - lse[..., None]
         lp_eos = work[..., eos_id] - lse
+        if mask is not None:
+            allowed_sum = (work * mask).sum(-1)
+        else:
+            allowed_sum = (work.gather(2, candidate_index) * candidate_ok).sum(-1)
         # Σ_{a allowed} log π(a) = Σ_{a allowed} z_a − n · lse, in float64: n · lse is large.
-        n_allowed = allowed.sum(-1).double()
-        lp_all = torch.where(allowed, work, 0.0).sum(-1).double() - n_allowed * lse.double()
+        lp_all = allowed_sum.double() - n_allowed.double() * lse.double()
         lp_other = lp_all - (lp_ref * ref_ok).sum(-1).double() - (lp_eos * eos_ok).double()
         expected = (p_ref * lp_ref).sum(-1) + p_eos * lp_eos + p_other * lp_other.float()
         ctx.save_for_backward(
-            logits, index, p_ref, p_eos, p_other, ref_ok, eos_ok, allowed, state_weight
-        )
+            logits, index, p_ref, p_eos, p_other, ref_ok, eos_ok, mask, candidate_index,
+            candidate_ok, state_weight,
+        )  # fmt: skip
         ctx.eos_id = eos_id
         return -(state_weight * expected).sum()
 
     @staticmethod
     def backward(ctx: Any, grad_output: torch.Tensor):  # type: ignore[override]
-        logits, index, p_ref, p_eos, p_other, ref_ok, eos_ok, allowed, state_weight = (
-            ctx.saved_tensors
-        )
+        (
+            logits, index, p_ref, p_eos, p_other, ref_ok, eos_ok, mask, candidate_index,
+            candidate_ok, state_weight,
+        ) = ctx.saved_tensors  # fmt: skip
         scale = (state_weight * grad_output)[..., None]  # [B, T, 1]
+        other = p_other[..., None] * scale
         softmax = torch.softmax(logits.detach().float(), dim=-1)
-        # c (softmax − p_other · allowed) in one fused pass, then the reference tokens and
-        # EOS take their own target instead of p_other (scatter_add: repeats add 0).
-        grad = softmax.mul_(scale).sub_(allowed * (p_other[..., None] * scale))
+        # c (softmax − p_other on the allowed tokens), then the reference tokens and EOS
+        # take their own target instead of p_other (scatter_add: repeats add 0).
+        grad = softmax.mul_(scale)
+        if mask is not None:
+            grad.addcmul_(mask, other, value=-1.0)
+        else:
+            grad.scatter_add_(2, candidate_index, -other * candidate_ok)
         grad.scatter_add_(2, index, -(p_ref - p_other[..., None]) * ref_ok * scale)
         grad[..., ctx.eos_id] -= (p_eos - p_other) * eos_ok * scale[..., 0]
-        return (grad.to(logits.dtype),) + (None,) * 9
+        return (grad.to(logits.dtype),) + (None,) * 12
 
 
 class ImitationTrainer(Seq2SeqTrainer):
@@ -567,8 +654,8 @@ class ImitationTrainer(Seq2SeqTrainer):
         outputs = model(**inputs, decoder_input_ids=decoder_input_ids)
         logits = outputs.logits
         # The allowed actions of every state t = decoder_input_ids[:, 1 : t + 1], built on
-        # the CPU from the task's masks (a [B, T, V] bool; the candidate form where it has one).
-        allowed = rollin_state_masks(
+        # the CPU from the task's masks (the candidate form where it has one, else [B, T, V]).
+        allowed = rollin_state_actions(
             self.actions, inputs["input_ids"], decoder_input_ids, logits.shape[1], logits.shape[2]
         )
         loss = cost_sensitive_loss(

@@ -24,6 +24,7 @@ from seqil.algorithms.config import parse_config
 from seqil.algorithms.engine import (
     IGNORE_INDEX,
     Collator,
+    StateActions,
     cost_sensitive_loss,
     make_trainer,
     prepare,
@@ -177,6 +178,50 @@ def test_fused_loss_equals_dense_with_a_mask() -> None:
         assert torch.allclose(dense_logits.grad, fast_logits.grad, atol=1e-6), tau
         assert fast_logits.grad[1, 5].abs().max() == 0  # not a trained position
         assert fast_logits.grad[1, 1].abs().max() == 0  # nothing allowed
+
+
+def test_candidate_form_equals_the_dense_mask() -> None:
+    # The trainer passes NER's / a bag's allowed actions as candidates [B, W] + ok [B, T, W]
+    # (no [B, T, V] tensor); value and gradient equal the dense mask's and the dense loss's.
+    g = torch.Generator().manual_seed(1)
+    batch, steps, vocab, eos = 4, 5, 40, 1
+    # Per row 9 distinct ids: 7 candidates (the last one EOS), then 2 outside the candidates.
+    rows = torch.stack([torch.randperm(vocab - 2, generator=g)[:9] + 2 for _ in range(batch)])
+    ids = rows[:, :7].clone()
+    ids[:, -1] = eos
+    ids[0, 3] = 0  # padding (the pad id) in a candidate row is never allowed
+    ok = torch.rand(batch, steps, ids.shape[1], generator=g) < 0.6
+    ok[0, :, 3] = False
+    ok[:, 0, :] = True
+    ok[0, 0, 3] = False
+    actions = StateActions(ids=ids, ok=ok)
+    dense_mask = actions.dense(vocab)
+    assert dense_mask.sum() == ok.sum()
+    ref_tokens = torch.cat([ids[:, :3], rows[:, 7:]], 1)  # distinct: one cost per token
+    ref_tokens[1, 4] = -1
+    ref_costs = torch.randint(0, 3, (batch, steps, 5), generator=g).float()
+    ref_costs[1, :, 4] = float("inf")
+    other = torch.full((batch, steps), 3.0)
+    eos_cost = torch.randint(0, 4, (batch, steps), generator=g).float()
+    positions = torch.ones(batch, steps, dtype=torch.bool)
+    logits = torch.randn(batch, steps, vocab, generator=g)
+    grads, values = [], []
+    for allowed in (actions, dense_mask):
+        x = logits.clone().requires_grad_(True)
+        loss = cost_sensitive_loss(
+            x, ref_tokens, ref_costs, other, eos_cost, eos, 0.7, positions, allowed
+        )
+        loss.backward()
+        values.append(loss.detach())
+        grads.append(x.grad)
+    x = logits.clone().requires_grad_(True)
+    target = soft_targets(ref_tokens, ref_costs, other, eos_cost, vocab, eos, 0.7, actions)
+    assert float(target[~dense_mask].abs().sum()) == 0.0
+    dense = soft_cross_entropy(x, target)
+    dense.backward()
+    for value, grad in zip(values, grads, strict=True):
+        assert torch.allclose(value, dense.detach(), atol=1e-5)
+        assert torch.allclose(grad, x.grad, atol=1e-6)
 
 
 @pytest.mark.parametrize("name", ["ner", "summarize"])
