@@ -42,7 +42,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from seqil.algorithms.collect import collect
     from seqil.algorithms.config import ImitationConfig, parse_config
-    from seqil.algorithms.engine import make_trainer, prepare
+    from seqil.algorithms.engine import SOFT_TEMPERATURE, make_trainer, prepare
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -94,7 +94,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 prepared, prepared.train, beta=args.beta, seed=seed, with_costs=True, desc="agg"
             ),
         )
-        timed("aggrevate", "train", lambda data=data: fit(data, soft_temperature=0.5))
+        timed("aggrevate", "train", lambda data=data: fit(data, soft_temperature=SOFT_TEMPERATURE))
         print(f"  repeat {repeat + 1}/{args.repeats} done", flush=True)
 
     def total(variant: str) -> float:

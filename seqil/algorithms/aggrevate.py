@@ -25,7 +25,7 @@ from typing import Any
 
 import torch
 
-from seqil.algorithms.dagger import DAggerConfig, dagger_collector, train_rounds
+from seqil.algorithms.dagger import DAggerConfig, dagger_collector, rounds_metrics, train_rounds
 from seqil.algorithms.engine import (
     IGNORE_INDEX,
     SOFT_TEMPERATURE,
@@ -299,4 +299,4 @@ def train(config: AggreVaTeConfig) -> dict[str, Any]:
     prepared, total_steps = train_rounds(
         config, collector, trainer_kwargs={"soft_temperature": config.temperature}
     )
-    return finish_run(prepared, total_steps)
+    return finish_run(prepared, total_steps, rounds_metrics(config))

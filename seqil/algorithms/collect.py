@@ -52,7 +52,10 @@ def collect(
     dataset = shard(dataset)
     model = prepared.model
     device = next(model.parameters()).device
-    generator = torch.Generator(device=device).manual_seed(seed + 7919 * rank)
+    # Each rank's stream is hashed from (seed, rank): seed + c·rank could meet another
+    # round's derived seed.
+    rank_seed = seed if rank == 0 else _rank_seed(seed, rank)
+    generator = torch.Generator(device=device).manual_seed(rank_seed)
     batch_size = prepared.config.per_device_eval_batch_size
     start_id = model.config.decoder_start_token_id
     start_id = prepared.pad_id if start_id is None else int(start_id)
@@ -104,3 +107,12 @@ def collect(
     # Back to dataset order, so a round's rows line up with its inputs.
     ordered = {k: restore_order(batches, v) for k, v in columns.items()}
     return Dataset.from_dict(gather_rows(ordered))
+
+
+def _rank_seed(seed: int, rank: int) -> int:
+    """A 31-bit seed for rank ``rank`` > 0 of a roll-in seeded ``seed`` (rank 0 keeps
+    ``seed``, so one process draws exactly what it always drew)."""
+    import numpy as np
+
+    entropy = [int(seed) % 2**64, int(rank)]
+    return int(np.random.SeedSequence(entropy).generate_state(1, dtype=np.uint32)[0] >> 1)

@@ -106,6 +106,8 @@ def test_round_epochs_trains_k_epochs_on_each_aggregate(
     assert metrics["train_steps"] == 12
     manifest = RoundStore(tmp_path / algo).read()
     assert [(r.examples, r.steps) for r in manifest.rounds] == [(64, 4), (64, 8)]
+    # Both learners report the steps each round took in their metrics.
+    assert [metrics[f"round_{i}_steps"] for i in range(2)] == [4.0, 8.0]
     assert recorder.lrs == pytest.approx(linear_with_warmup(12, 0), abs=1e-12)
     assert recorder.adam_steps == list(range(1, 13))
 
