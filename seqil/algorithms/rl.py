@@ -290,7 +290,7 @@ class RLObjective:
         self.rewards = RewardSet(parse_reward_spec(rl_config.reward), oracle=prepared.oracle)
         self.actions = prepared.action_mask()
         self.moving_baseline: float | None = None
-        self.generator = torch.Generator().manual_seed(rl_config.seed)
+        self.generator: torch.Generator | None = None  # made on the batch's device
         # The frozen reference policy exists only when its KL term is used.
         self.reference_model = None
         if rl_config.kl_coef > 0:
@@ -344,6 +344,9 @@ class RLObjective:
 
         # 1. Samples (MIXER: the reference's first m − Δ tokens forced, then sampled).
         delta = self.mixer_delta(step)
+        if self.generator is None or self.generator.device != torch.device(device):
+            # A CPU generator cannot draw on CUDA: one stream, on the batch's device.
+            self.generator = torch.Generator(device=device).manual_seed(int(rl.seed))
         forced = forced_lengths = None
         if delta > 0:
             keep = torch.tensor([max(len(r) - delta, 0) for r in refs])
