@@ -269,10 +269,14 @@ def report(args: argparse.Namespace, seeds: list[int], algos: list[str]) -> str:
         for name, value in trivial_baselines(task, baseline_run).items():
             out.append(f"| {name} | {value:.4g} |")
         gaps = [metrics["bc", s]["error_gap"] for s in seeds]
-        low, high = t_interval(gaps)
-        verdict = "beyond noise" if low > 0 else "NOT beyond noise"
-        out += ["", f"BC's exposure gap (FR − TF error): {mean_std(gaps)}, 95 % t interval over "
-                f"seeds [{low:+.4f}, {high:+.4f}] — {verdict}.", ""]  # fmt: skip
+        if len(gaps) < 2:
+            out += ["", f"BC's exposure gap (FR − TF error): {gaps[0]:.4g} (one seed: no "
+                    "interval, so no claim that it exceeds noise).", ""]  # fmt: skip
+        else:
+            low, high = t_interval(gaps)
+            verdict = "beyond noise" if low > 0 else "NOT beyond noise"
+            out += ["", f"BC's exposure gap (FR − TF error): {mean_std(gaps)}, 95 % t interval "
+                    f"over seeds [{low:+.4f}, {high:+.4f}] — {verdict}.", ""]  # fmt: skip
     shown = SHOWN[task]
     lines = [
         f"| learner | {' | '.join(shown)} | IQM {primary} | TF error | FR error | gap (FR − TF)"

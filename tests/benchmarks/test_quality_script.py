@@ -1,0 +1,56 @@
+"""The study script's statistics and row options, by hand (the runs themselves are the
+studies in the task READMEs)."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "quality.py"
+
+
+@pytest.fixture(scope="module")
+def quality():
+    spec = importlib.util.spec_from_file_location("quality_benchmark", SCRIPT)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_iqm_is_the_mean_of_the_middle_half(quality) -> None:
+    # 5 seeds: the lowest and highest are cut (25 % of 5, rounded down, each side).
+    assert quality.iqm([1.0, 2.0, 3.0, 4.0, 100.0]) == pytest.approx(3.0)
+    # 8 seeds: two cut each side.
+    assert quality.iqm([0, 10, 1, 2, 3, 4, -10, 20]) == pytest.approx(2.5)
+
+
+def test_t_interval_by_hand(quality) -> None:
+    values = [0.10, 0.12, 0.14, 0.16, 0.18]  # mean 0.14, sd 0.0316, t(0.975, 4) = 2.776
+    low, high = quality.t_interval(values)
+    half = 2.7764451 * np.std(values, ddof=1) / np.sqrt(5)
+    assert (low, high) == pytest.approx((0.14 - half, 0.14 + half), abs=1e-6)
+
+
+def test_variants_parse_into_rows(quality) -> None:
+    rows = quality.parse_variants("dagger_k1=dagger:--rounds 2 --round-epochs 1; bc_e3=bc:")
+    assert rows == {
+        "dagger_k1": ("dagger", ["--rounds", "2", "--round-epochs", "1"]),
+        "bc_e3": ("bc", []),
+    }
+    with pytest.raises(SystemExit, match="NAME=ALGO"):
+        quality.parse_variants("dagger --rounds 2")
+
+
+def test_ner_corpus_f1_from_per_sentence_counts(quality) -> None:
+    records = [
+        {"prediction": "B-PER I-PER O", "references": ["B-PER I-PER O"]},  # tp 1
+        {"prediction": "O O", "references": ["B-LOC O"]},  # fn 1
+        {"prediction": "B-ORG O", "references": ["O O"]},  # fp 1
+    ]
+    scores = quality.per_example_scores("ner", records)
+    assert scores.tolist() == [[1, 1, 1], [0, 0, 1], [0, 1, 0]]
+    assert quality.corpus_value("ner", scores) == pytest.approx(2 * 1 / (2 + 2))
