@@ -280,25 +280,38 @@ def report(args: argparse.Namespace, seeds: list[int], algos: list[str]) -> str:
     shown = SHOWN[task]
     lines = [
         f"| learner | {' | '.join(shown)} | IQM {primary} | TF error | FR error | gap (FR − TF)"
-        f" | steps | Δ{primary} vs BC [95 % CI] |",
-        "|---" * (len(shown) + 7) + "|",
+        f" | steps | Δ{primary} vs BC [95 % CI] | Δ over seeds [95 % t] |",
+        "|---" * (len(shown) + 8) + "|",
     ]
     for a in algos:
         cells = [mean_std([metrics[a, s][k] for s in seeds]) for k in shown]
         cells.append(f"{iqm([corpus_value(task, scores[a, s]) for s in seeds]):.4g}")
         cells += [mean_std([metrics[a, s][k] for s in seeds]) for k in ERRORS]
         cells.append(f"{statistics.mean(metrics[a, s]['train_steps'] for s in seeds):.0f}")
-        if a == "bc" or "bc" not in algos:
+        reference = args.against.get(a, "bc")
+        if a == reference or reference not in algos or a == "bc":
             cells.append("—")
         else:
             point, low, high = paired_bootstrap(
                 task,
                 [scores[a, s] for s in seeds],
-                [scores["bc", s] for s in seeds],
+                [scores[reference, s] for s in seeds],
                 args.bootstrap,
                 seed=0,
             )
-            cells.append(f"{point:+.4f} [{low:+.4f}, {high:+.4f}]")
+            against = "" if reference == "bc" else f" (vs {reference})"
+            cells.append(f"{point:+.4f} [{low:+.4f}, {high:+.4f}]{against}")
+        if a == reference or reference not in algos or a == "bc" or len(seeds) < 2:
+            cells.append("—")
+        else:
+            # The bootstrap above resamples test examples at fixed seeds; this interval is
+            # over the seeds themselves (the same seed's learner − reference, t interval).
+            per_seed = [
+                corpus_value(task, scores[a, s]) - corpus_value(task, scores[reference, s])
+                for s in seeds
+            ]
+            low, high = t_interval(per_seed)
+            cells.append(f"{np.mean(per_seed):+.4f} [{low:+.4f}, {high:+.4f}]")
         lines.append(f"| {a} | " + " | ".join(cells) + " |")
     return "\n".join(out + lines) + "\n"
 
@@ -329,9 +342,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="extra rows NAME=ALGO:OPTIONS separated by ';' (e.g. "
         "'dagger_k1=dagger:--round-epochs 1'); name them in --algos",
     )
+    parser.add_argument(
+        "--against",
+        default="",
+        help="rows whose Δ is taken against another row than bc, ROW=REFERENCE,… (e.g. "
+        "'dagger_k1=bc_e3': a learner with another step budget against BC at that budget)",
+    )
     args, extra = parser.parse_known_args(argv)
     args.out = args.out or f"runs/quality-{args.task}"
     args.variants = parse_variants(args.variants)
+    args.against = dict(
+        pair.split("=", 1) for pair in filter(None, (x.strip() for x in args.against.split(",")))
+    )
     seeds = [int(s) for s in args.seeds.split(",")]
     algos = [a.strip() for a in args.algos.split(",")]
     if not args.report_only:
