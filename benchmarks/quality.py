@@ -177,7 +177,7 @@ def t_interval(values: Sequence[float]) -> tuple[float, float]:
 
 
 def _run_task(run: Path):
-    """(task, tokenizer, encoded test split, raw test split) of a finished run."""
+    """(task, tokenizer, encoded test split, raw test split, data source) of a finished run."""
     from transformers import AutoTokenizer
 
     from seqil.tasks import get_task
@@ -194,7 +194,7 @@ def _run_task(run: Path):
     raw = task.load(source, split="test")
     raw = raw.select(range(min(config.get("max_eval_examples") or len(raw), len(raw))))
     tokenizer = AutoTokenizer.from_pretrained(str(run / "tokenizer"))
-    return task, tokenizer, task.encode(raw, tokenizer), raw
+    return task, tokenizer, task.encode(raw, tokenizer), raw, source
 
 
 def trivial_baselines(task_name: str, run: Path, seed: int = 0) -> dict[str, float]:
@@ -202,7 +202,7 @@ def trivial_baselines(task_name: str, run: Path, seed: int = 0) -> dict[str, flo
     NER: every token ``O`` (the majority tag); descrambling: a uniformly random order of the
     bag and the source order copied; summarisation: the source's first k words (lead-k, k =
     the mean reference length of the training split, so the test split chooses nothing)."""
-    task, tokenizer, encoded, raw = _run_task(run)
+    task, tokenizer, encoded, raw, source = _run_task(run)
     if task_name == "ner":
         records = [
             {"prediction": " ".join("O" for _ in r.split()), "references": [r]}
@@ -224,10 +224,6 @@ def trivial_baselines(task_name: str, run: Path, seed: int = 0) -> dict[str, flo
     if task_name == "summarize":
         from seqil.metrics import get_metric
 
-        config = json.loads((run / "config.seqil.json").read_text(encoding="utf-8"))
-        data = config.get("data")
-        parts = [x for x in str(data).split(",") if x] if data else None
-        source = (parts if len(parts) > 1 else parts[0]) if parts else config.get("dataset")
         train_refs = task.load(source, split="train")["references"]
         k = round(float(np.mean([len(r[0].split()) for r in train_refs])))
         metric = get_metric(PRIMARY["summarize"])
