@@ -7,7 +7,7 @@ import math
 
 import torch
 
-from seqil.algorithms.engine import cost_sensitive_loss, soft_cross_entropy, soft_targets
+from seqil.algorithms.engine import cost_sensitive_loss, soft_targets
 
 EOS = 1
 
@@ -46,7 +46,7 @@ def test_temperature_is_in_units_of_the_smallest_cost_gap() -> None:
     assert torch.allclose(tied[0, 0, 2:], torch.full((3,), 1 / 3))
 
 
-def test_decomposed_loss_equals_dense_cross_entropy() -> None:
+def test_decomposed_loss_equals_dense_cross_entropy(fused_equals_dense) -> None:
     g = torch.Generator().manual_seed(0)
     batch, steps, vocab, width = 3, 5, 11, 4
     logits = torch.randn(batch, steps, vocab, generator=g)
@@ -62,20 +62,10 @@ def test_decomposed_loss_equals_dense_cross_entropy() -> None:
     positions[1, 4] = False
     allowed = torch.ones(batch, steps, vocab, dtype=torch.bool)  # every action allowed
     for tau in (0.3, 1.0, 4.0):
-        targets = soft_targets(ref_tokens, ref_costs, other, eos, vocab, EOS, tau, allowed)
-        targets = targets * positions[..., None]
-        dense_logits = logits.clone().requires_grad_(True)
-        dense = soft_cross_entropy(dense_logits, targets)
-        fast_logits = logits.clone().requires_grad_(True)
-        fast = cost_sensitive_loss(
-            fast_logits, ref_tokens, ref_costs, other, eos, EOS, tau, positions, allowed
+        _, grad = fused_equals_dense(
+            logits, ref_tokens, ref_costs, other, eos, EOS, tau, positions, allowed
         )
-        assert torch.allclose(dense, fast, atol=1e-5), (tau, dense, fast)
-        # The hand-written backward (π − p per state) equals autograd through the dense loss.
-        (2.0 * dense).backward()
-        (2.0 * fast).backward()
-        assert torch.allclose(dense_logits.grad, fast_logits.grad, atol=1e-6), tau
-        assert fast_logits.grad[1, 4].abs().max() == 0  # an untrained state gets no gradient
+        assert grad[1, 4].abs().max() == 0  # an untrained state gets no gradient
 
 
 def test_states_without_finite_costs_are_ignored() -> None:

@@ -139,7 +139,7 @@ def test_lols_targets_stay_on_allowed_actions(name: str, tmp_path: Path) -> None
         assert row["labels"][t] == candidates[costs.index(min(costs))]
 
 
-def test_fused_loss_equals_dense_with_a_mask() -> None:
+def test_fused_loss_equals_dense_with_a_mask(fused_equals_dense) -> None:
     g = torch.Generator().manual_seed(0)
     batch, steps, vocab, width, eos = 3, 6, 13, 4, 1
     logits = torch.randn(batch, steps, vocab, generator=g) * 3
@@ -161,23 +161,14 @@ def test_fused_loss_equals_dense_with_a_mask() -> None:
     positions = torch.ones(batch, steps, dtype=torch.bool)
     positions[1, 5] = False
     for tau in (0.2, 1.0, 3.0):
-        targets = soft_targets(ref_tokens, ref_costs, other, eos_cost, vocab, eos, tau, allowed)
-        targets = targets * positions[..., None]
+        targets, grad = fused_equals_dense(
+            logits, ref_tokens, ref_costs, other, eos_cost, eos, tau, positions, allowed
+        )
         assert float(targets[~allowed].abs().sum()) == 0.0
         assert torch.allclose(targets[0, 0, 5], torch.tensor(1.0))
         assert targets[1, 1].sum() == 0
-        dense_logits = logits.clone().requires_grad_(True)
-        dense = soft_cross_entropy(dense_logits, targets)
-        fast_logits = logits.clone().requires_grad_(True)
-        fast = cost_sensitive_loss(
-            fast_logits, ref_tokens, ref_costs, other, eos_cost, eos, tau, positions, allowed
-        )
-        assert torch.allclose(dense, fast, atol=1e-5), (tau, dense, fast)
-        (2.0 * dense).backward()
-        (2.0 * fast).backward()
-        assert torch.allclose(dense_logits.grad, fast_logits.grad, atol=1e-6), tau
-        assert fast_logits.grad[1, 5].abs().max() == 0  # not a trained position
-        assert fast_logits.grad[1, 1].abs().max() == 0  # nothing allowed
+        assert grad[1, 5].abs().max() == 0  # not a trained position
+        assert grad[1, 1].abs().max() == 0  # nothing allowed
 
 
 def test_candidate_form_equals_the_dense_mask() -> None:
