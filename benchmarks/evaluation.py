@@ -37,11 +37,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     import torch
     from transformers.utils import logging as hf_logging
 
-    from seqil.algorithms.engine import TaskActions, length_batches, pad_batch
     from seqil.evaluation import load_policy
     from seqil.evaluation.evaluate import evaluate_exposure
     from seqil.evaluation.policies import ModelPolicy
     from seqil.evaluation.report import build_report
+    from seqil.mdp.actions import TaskActions
+    from seqil.mdp.batching import length_batches, pad_batch
     from seqil.models import build_default_model
     from seqil.tasks import get_task
 

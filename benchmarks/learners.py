@@ -42,7 +42,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from seqil.algorithms.collect import collect
     from seqil.algorithms.config import ImitationConfig, parse_config
-    from seqil.algorithms.engine import SOFT_TEMPERATURE, make_trainer, prepare
+    from seqil.algorithms.losses import SOFT_TEMPERATURE
+    from seqil.algorithms.setup import prepare
+    from seqil.algorithms.trainer import make_trainer
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -210,7 +210,7 @@ def trivial_baselines(task_name: str, run: Path, seed: int = 0) -> dict[str, flo
         ]
         return {"all-O (majority tag)": corpus_value("ner", per_example_scores("ner", records))}
     if task_name == "descramble":
-        from seqil.algorithms.engine import strip_reference
+        from seqil.mdp.batching import strip_reference
 
         eos, pad = tokenizer.eos_token_id, tokenizer.pad_token_id
         refs = [strip_reference(x, eos, pad) for x in encoded["labels"]]

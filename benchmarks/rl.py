@@ -40,8 +40,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from seqil.algorithms import get_algorithm
     from seqil.algorithms.config import parse_config
-    from seqil.algorithms.engine import make_trainer, prepare
     from seqil.algorithms.rl import RLCollator, RLTrainer
+    from seqil.algorithms.setup import prepare
+    from seqil.algorithms.trainer import make_trainer
 
     if args.threads:
         torch.set_num_threads(args.threads)

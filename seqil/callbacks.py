@@ -26,6 +26,7 @@ from typing import Any
 import torch
 from transformers import Seq2SeqTrainer, TrainerCallback
 
+from seqil.algorithms.hooks import SeqilTrainerMixin
 from seqil.errors import SeqilError
 
 PREFIX = "eval_exposure/"
@@ -134,58 +135,23 @@ class ExposureBiasCallback(TrainerCallback):
         return control
 
 
-# ---------------------------------------------------------------------- the trainer mixin
-class SeqilTrainerMixin:
-    """Lets seqil callbacks rewrite training batches (``seqil_input_hooks``) and replace the
-    training loss (``seqil_loss_hook``). Mix it in before the Trainer class::
-
-        class MyTrainer(SeqilTrainerMixin, Seq2SeqTrainer): ...
-    """
-
-    def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
-        inputs = dict(inputs)
-        if model.training:
-            for hook in getattr(self, "seqil_input_hooks", ()):
-                inputs = hook(self, model, inputs)
-            loss_hook = getattr(self, "seqil_loss_hook", None)
-            if loss_hook is not None:
-                result = loss_hook(self, model, inputs)
-                if result is not None:
-                    loss, outputs = result
-                    return (loss, outputs) if return_outputs else loss
-        inputs.pop("example_index", None)
-        return super().compute_loss(  # type: ignore[misc]
-            model, inputs, return_outputs=return_outputs, num_items_in_batch=num_items_in_batch
-        )
-
-    def log(self, logs: dict[str, float], *args: Any, **kwargs: Any) -> None:
-        # Added here, not in a callback's on_log: by then log_history and the report_to
-        # integrations have already taken the dict.
-        if "loss" in logs:
-            for provider in getattr(self, "seqil_log_providers", ()):
-                logs.update(provider())
-        super().log(logs, *args, **kwargs)  # type: ignore[misc]
-
-
-def _add_log_provider(trainer: Any, provider: Any) -> None:
-    trainer.seqil_log_providers = [*getattr(trainer, "seqil_log_providers", []), provider]
-
-
+# ---------------------------------------------------------------------- the trainer
 class SeqilSeq2SeqTrainer(SeqilTrainerMixin, Seq2SeqTrainer):
-    """``Seq2SeqTrainer`` with :class:`SeqilTrainerMixin`."""
+    """``Seq2SeqTrainer`` with :class:`~seqil.algorithms.hooks.SeqilTrainerMixin` (the hooks
+    the learners' own trainer uses)."""
 
 
 def _require_mixin(trainer: Any, what: str) -> None:
     if not isinstance(trainer, SeqilTrainerMixin):
         raise SeqilError(
             f"{what} rewrites batches or the loss: build the trainer from a class that mixes "
-            "in seqil.callbacks.SeqilTrainerMixin (e.g. SeqilSeq2SeqTrainer)"
+            "in seqil.algorithms.hooks.SeqilTrainerMixin (e.g. seqil.callbacks.SeqilSeq2SeqTrainer)"
         )
 
 
 def _prepared(task: Any, tokenizer: Any, model: Any, args: Any) -> Any:
     """The engine's view of a user's own task, tokenizer, model and arguments."""
-    from seqil.algorithms.engine import Prepared
+    from seqil.algorithms.setup import Prepared
 
     return Prepared(
         config=args, task=task, tokenizer=tokenizer, model=model, oracle=task.oracle(tokenizer),
@@ -305,23 +271,18 @@ class DAggerCallback(TrainerCallback):
         return float(value)
 
     def collect_round(self, model: Any, args: Any) -> int:
-        """One DAgger round now: roll in, label, aggregate. Returns the round number."""
-        from seqil.algorithms.collect import collect
-        from seqil.algorithms.rounds import round_seed
+        """One DAgger round now (``seqil.algorithms.dagger.collect_round``, the round of
+        ``seqil train --algo dagger``): roll in, label, aggregate. Returns the round number."""
+        from seqil.algorithms.dagger import collect_round, rollin_collector
 
         round_index = self.dataset.rounds + 1
-        inputs = self.dataset.references
-        if self.examples_per_round is not None and self.examples_per_round < len(inputs):
-            generator = torch.Generator().manual_seed(round_seed(self.seed, round_index, "inputs"))
-            chosen = torch.randperm(len(inputs), generator=generator)[: self.examples_per_round]
-            inputs = inputs.select(sorted(chosen.tolist()))
         prepared = _prepared(self.task, self.tokenizer, model, args)
         beta = self.beta_of(round_index)
-        collected = collect(
-            prepared, inputs.select_columns(["input_ids", "labels"]), beta=beta,
-            mixing=self.mixing, sample=self.sample,
-            seed=round_seed(self.seed, round_index, "collect"),
-            desc=f"DAgger round {round_index}",
+        collected = collect_round(
+            prepared, self.dataset.references.select_columns(["input_ids", "labels"]),
+            round_index, beta=beta, seed=self.seed,
+            collector=rollin_collector(mixing=self.mixing, sample=self.sample),
+            examples=self.examples_per_round, desc=f"DAgger round {round_index}",
         )  # fmt: skip
         self.dataset.add_round(collected)
         entry = {"round": float(round_index), "beta": beta, "examples": float(len(collected))}
@@ -394,10 +355,9 @@ class ScheduledSamplingCallback(TrainerCallback):
         _require_mixin(trainer, "ScheduledSamplingCallback")
         prepared = _prepared(self.task, self.tokenizer, trainer.model, trainer.args)
         self.hook = MixInputs(prepared, self.options, seed=self.seed)  # type: ignore[arg-type]
-        hooks = list(getattr(trainer, "seqil_input_hooks", []))
-        trainer.seqil_input_hooks = [*hooks, self.hook]
-        _add_log_provider(
-            trainer, lambda: {"scheduled_sampling/epsilon": float(self.hook.last_epsilon)}
+        trainer.add_input_hook(self.hook)
+        trainer.add_log_provider(
+            lambda: {"scheduled_sampling/epsilon": float(self.hook.last_epsilon)}
         )
         self.trainer = trainer
         if self not in trainer.callback_handler.callbacks:
@@ -433,7 +393,7 @@ class RLLossCallback(TrainerCallback):
         self.objective: Any = None
 
     def attach(self, trainer: Any) -> RLLossCallback:
-        from seqil.algorithms.rl import RLObjective
+        from seqil.algorithms.rl import RLObjective, rl_loss_hook
 
         _require_mixin(trainer, "RLLossCallback")
         options = SimpleNamespace(**vars(self.options))
@@ -441,14 +401,9 @@ class RLLossCallback(TrainerCallback):
         prepared = _prepared(self.task, self.tokenizer, trainer.model, trainer.args)
         self.objective = RLObjective(prepared, options)
 
-        def loss_hook(trainer: Any, model: Any, inputs: dict[str, Any]):
-            inputs = dict(inputs)
-            index = inputs.pop("example_index", None)
-            return self.objective.loss(model, inputs, index, trainer.state.global_step)
-
-        trainer.seqil_loss_hook = loss_hook
-        _add_log_provider(
-            trainer, lambda: {f"rl/{k}": v for k, v in self.objective.pop_stats().items()}
+        trainer.set_loss_hook(rl_loss_hook(self.objective))
+        trainer.add_log_provider(
+            lambda: {f"rl/{k}": v for k, v in self.objective.pop_stats().items()}
         )
         if self not in trainer.callback_handler.callbacks:
             trainer.add_callback(self)

@@ -75,7 +75,7 @@ def main(argv: Sequence[str] | None = None, *, task: str) -> int:
 def run(args: argparse.Namespace, task_name: str, argv: list[str]) -> dict[str, Any]:
     from transformers import Seq2SeqTrainingArguments, set_seed
 
-    from seqil.algorithms.engine import Collator, write_json_atomic
+    from seqil.algorithms.data import Collator
     from seqil.callbacks import (
         AggregatedDataset,
         DAggerCallback,
@@ -87,6 +87,7 @@ def run(args: argparse.Namespace, task_name: str, argv: list[str]) -> dict[str, 
     from seqil.errors import SeqilError
     from seqil.models import build_default_model, load_model, load_tokenizer
     from seqil.models.card import model_card
+    from seqil.runs import write_json_atomic
     from seqil.tasks import get_task
 
     if args.data and args.dataset:

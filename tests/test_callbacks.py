@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from transformers import Seq2SeqTrainer, Seq2SeqTrainingArguments, TrainerCallback
 
-from seqil.algorithms.engine import Collator
+from seqil.algorithms.data import Collator
 from seqil.callbacks import PREFIX, ExposureBiasCallback
 from seqil.errors import SeqilError
 from seqil.models import build_default_model
@@ -246,7 +246,7 @@ def test_rl_loss_callback_in_a_plain_script(tmp_path, monkeypatch) -> None:
 def test_dagger_callback_rounds_never_share_a_seed_stream(monkeypatch) -> None:
     """Round i of seed s and round j of seed s' draw different streams whenever (s, i) ≠
     (s', j) — with seed + i, round 2 of seed 0 replayed round 1 of seed 1."""
-    import seqil.algorithms.collect as collect_module
+    import seqil.algorithms.dagger as dagger_module
     from seqil.callbacks import AggregatedDataset, DAggerCallback
 
     task = get_task("ner")
@@ -261,7 +261,8 @@ def test_dagger_callback_rounds_never_share_a_seed_stream(monkeypatch) -> None:
         calls.append((seed, tuple(tuple(x) for x in inputs["input_ids"])))
         return inputs.select(range(0))  # an empty round: nothing to train here
 
-    monkeypatch.setattr(collect_module, "collect", fake_collect)
+    # The callback runs the learner's own round (dagger.collect_round -> collect).
+    monkeypatch.setattr(dagger_module, "collect", fake_collect)
     for seed in (0, 1, 2):
         dataset = AggregatedDataset(task.encode(train, tok), start_id=tok.pad_token_id)
         callback = DAggerCallback(task, tok, dataset, examples_per_round=8, seed=seed)

@@ -19,7 +19,7 @@ import torch
 
 from seqil.algorithms import get_algorithm
 from seqil.algorithms.config import parse_config
-from seqil.algorithms.engine import prepare
+from seqil.algorithms.setup import prepare
 from seqil.models import load_model
 from seqil.tasks import get_task
 

@@ -1,4 +1,6 @@
-"""The learners, one module each, all on the engine in ``engine.py``.
+"""The learners, one module each, on shared machinery: ``setup`` (config → task, model,
+data), ``trainer`` (the Trainer and how a run ends), ``losses``, ``data``, ``hooks``,
+``collect`` and ``rounds``; the roll-ins and masks they use live in ``seqil.mdp``.
 
 ``get_algorithm(name)`` returns ``(config class, train function)``; modules are imported on
 demand because they pull in torch and transformers.

@@ -26,16 +26,12 @@ from typing import Any
 import torch
 
 from seqil.algorithms.dagger import DAggerConfig, dagger_collector, rounds_metrics, train_rounds
-from seqil.algorithms.engine import (
-    IGNORE_INDEX,
-    SOFT_TEMPERATURE,
-    Prepared,
-    finish_run,
-    pad_batch,
-    references_tensor,
-)
-from seqil.algorithms.rollin import OracleExpert, roll_in
+from seqil.algorithms.losses import SOFT_TEMPERATURE
+from seqil.algorithms.setup import Prepared
+from seqil.algorithms.trainer import finish_run
 from seqil.errors import SeqilError
+from seqil.mdp.batching import IGNORE_INDEX, pad_batch, references_tensor
+from seqil.mdp.rollin import OracleExpert, roll_in
 
 COST_ESTIMATES = ("auto", "exact", "rollout")
 ROLLOUTS = ("expert", "learner", "mixture")
@@ -134,7 +130,9 @@ def collect_lols(
         rows = dataset[begin : begin + config.per_device_eval_batch_size]
         input_ids = pad_batch(rows["input_ids"], pad).to(device)
         attention = (input_ids != pad).long()
-        references, ref_lengths = references_tensor(prepared, rows["labels"])
+        references, ref_lengths = references_tensor(
+            rows["labels"], prepared.eos_id, prepared.pad_id
+        )
         expert = OracleExpert(prepared.oracle, references, ref_lengths, eos)
         rollin = roll_in(
             model, input_ids, attention, max_length=max_length, eos_id=eos, pad_id=pad,

@@ -10,12 +10,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from seqil.algorithms.config import ImitationConfig
-from seqil.algorithms.engine import (
-    check_not_clobbering,
-    finish_run,
-    make_trainer,
-    prepare,
-)
+from seqil.algorithms.setup import prepare
+from seqil.algorithms.trainer import finish_run, make_trainer
+from seqil.runs import check_not_clobbering
 
 
 @dataclass

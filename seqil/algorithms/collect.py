@@ -12,15 +12,15 @@ from typing import Any
 
 import torch
 
-from seqil.algorithms.engine import (
+from seqil.algorithms.setup import Prepared
+from seqil.mdp.batching import (
     IGNORE_INDEX,
-    Prepared,
     length_batches,
     pad_batch,
     references_tensor,
     restore_order,
 )
-from seqil.algorithms.rollin import OracleExpert, roll_in
+from seqil.mdp.rollin import OracleExpert, roll_in
 
 
 def collect(
@@ -67,7 +67,9 @@ def collect(
     for index in tqdm(batches, desc=desc, leave=False):
         rows = dataset[index]
         input_ids = pad_batch(rows["input_ids"], prepared.pad_id)
-        references, ref_lengths = references_tensor(prepared, rows["labels"])
+        references, ref_lengths = references_tensor(
+            rows["labels"], prepared.eos_id, prepared.pad_id
+        )
         expert = OracleExpert(prepared.oracle, references, ref_lengths, prepared.eos_id)
         rollin = roll_in(
             model,

@@ -31,17 +31,13 @@ from typing import Any
 from seqil.algorithms.collect import collect
 from seqil.algorithms.config import ImitationConfig
 from seqil.algorithms.distributed import barrier, is_main
-from seqil.algorithms.engine import (
-    Prepared,
-    check_not_clobbering,
-    finish_run,
-    make_trainer,
-    prepare,
-)
-from seqil.algorithms.rollin import MIXINGS
 from seqil.algorithms.rounds import RoundRecord, RoundStore, round_seed
 from seqil.algorithms.schedules import SCHEDULES, schedule_value
+from seqil.algorithms.setup import Prepared, prepare
+from seqil.algorithms.trainer import finish_run, make_trainer
 from seqil.errors import SeqilError
+from seqil.mdp.rollin import MIXINGS
+from seqil.runs import check_not_clobbering
 
 
 @dataclass
@@ -179,20 +175,46 @@ def planned_examples(prepared: Prepared, config: DAggerConfig, i: int) -> int:
     return min(config.rollin_examples, len(prepared.train))
 
 
-def round_inputs(prepared: Prepared, config: DAggerConfig, i: int) -> Any:
-    """The training inputs rolled in during round ``i`` (a seeded subset when asked)."""
-    train = prepared.train
-    if config.rollin_examples is None or config.rollin_examples >= len(train):
-        return train
-    seed = round_seed(config.seed, i, "inputs")
-    return train.shuffle(seed=seed).select(range(config.rollin_examples))
-
-
 Collector = Callable[..., Any]
 """(prepared, inputs, *, beta, seed, desc) -> a labelled round (a datasets.Dataset)."""
 
 
-def dagger_collector(config: DAggerConfig, with_costs: bool = False) -> Collector:
+def round_inputs(train: Any, examples: int | None, seed: int, i: int) -> Any:
+    """The training inputs rolled in during round ``i``: all of ``train``, or a subset of
+    ``examples`` drawn with the round's own seed."""
+    if examples is None or examples >= len(train):
+        return train
+    return train.shuffle(seed=round_seed(seed, i, "inputs")).select(range(examples))
+
+
+def collect_round(
+    prepared: Prepared,
+    train: Any,
+    i: int,
+    *,
+    beta: float,
+    seed: int,
+    collector: Collector,
+    examples: int | None = None,
+    desc: str | None = None,
+) -> Any:
+    """DAgger's round ``i`` (the one implementation, used by ``train_rounds`` and by
+    ``seqil.callbacks.DAggerCallback``): roll in with π_i = β π* + (1 − β) π̂ on the round's
+    inputs and label every visited state, each random stream from ``round_seed(seed, i, …)``.
+    Returns the labelled trajectories, one example per input."""
+    return collector(
+        prepared,
+        round_inputs(train, examples, seed, i),
+        beta=beta,
+        seed=round_seed(seed, i, "collect"),
+        desc=desc or f"round {i} roll-in (beta={beta:.3g})",
+    )
+
+
+def rollin_collector(
+    *, mixing: str = "state", sample: bool = False, temperature: float = 1.0,
+    with_costs: bool = False,
+) -> Collector:  # fmt: skip
     """Roll in with the mixture and label every state with the oracle (``collect``)."""
 
     def collector(prepared: Prepared, inputs: Any, *, beta: float, seed: int, desc: str):
@@ -200,15 +222,23 @@ def dagger_collector(config: DAggerConfig, with_costs: bool = False) -> Collecto
             prepared,
             inputs,
             beta=beta,
-            mixing=config.mixing,
-            sample=config.rollin_sample,
-            temperature=config.rollin_temperature,
+            mixing=mixing,
+            sample=sample,
+            temperature=temperature,
             seed=seed,
             with_costs=with_costs,
             desc=desc,
         )
 
     return collector
+
+
+def dagger_collector(config: DAggerConfig, with_costs: bool = False) -> Collector:
+    """``rollin_collector`` with the config's roll-in options."""
+    return rollin_collector(
+        mixing=config.mixing, sample=config.rollin_sample,
+        temperature=config.rollin_temperature, with_costs=with_costs,
+    )  # fmt: skip
 
 
 def train_rounds(
@@ -247,13 +277,10 @@ def train_rounds(
             optimizers = None  # the optimizer of the new model is rebuilt and reloaded below
         beta = config.beta(i)
         if record is None or not record.collected:
-            data = collector(
-                prepared,
-                round_inputs(prepared, config, i),
-                beta=beta,
-                seed=round_seed(config.seed, i, "collect"),
-                desc=f"round {i} roll-in (beta={beta:.3g})",
-            )
+            data = collect_round(
+                prepared, prepared.train, i, beta=beta, seed=config.seed,
+                collector=collector, examples=config.rollin_examples,
+            )  # fmt: skip
             if config.round_epochs is not None and len(data) != planned_examples(
                 prepared, config, i
             ):

@@ -38,20 +38,15 @@ from typing import Any
 import torch
 
 from seqil.algorithms.config import ImitationConfig
-from seqil.algorithms.engine import (
-    Collator,
-    ImitationTrainer,
-    Prepared,
-    check_not_clobbering,
-    finish_run,
-    pad_batch,
-    prepare,
-    state_masks,
-    strip_reference,
-)
+from seqil.algorithms.data import Collator
 from seqil.algorithms.rewards import RewardSet, parse_reward_spec
-from seqil.algorithms.rollin import roll_in
+from seqil.algorithms.setup import Prepared, prepare
+from seqil.algorithms.trainer import ImitationTrainer, finish_run
 from seqil.errors import SeqilError
+from seqil.mdp.actions import state_masks
+from seqil.mdp.batching import pad_batch, strip_reference
+from seqil.mdp.rollin import roll_in
+from seqil.runs import check_not_clobbering
 
 BASELINES = ("moving_average", "greedy", "batch_mean", "none")
 SHAPINGS = ("terminal", "potential")
@@ -265,7 +260,7 @@ def kl_to_reference(
 
 # ---------------------------------------------------------------------- the trainer
 class RLCollator(Collator):
-    """The engine's collator plus each row's ``example_index`` (to find its raw columns)."""
+    """The training collator plus each row's ``example_index`` (to find its raw columns)."""
 
     def __call__(self, features: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
         batch = super().__call__(features)
@@ -275,8 +270,8 @@ class RLCollator(Collator):
 
 class RLObjective:
     """The RL loss of the module docstring for one batch, independent of any trainer:
-    ``RLTrainer`` calls it, and so can the ``compute_loss`` of a user's own Trainer (see
-    ``seqil.callbacks.RLLossCallback``).
+    installed as a loss hook (``rl_loss_hook``) by ``RLTrainer`` and by
+    ``seqil.callbacks.RLLossCallback``.
 
     Args:
         prepared: the task, tokenizer, policy and oracle (``prepared.train`` with its raw
@@ -540,36 +535,38 @@ class RLObjective:
         return out.loss
 
 
+def rl_loss_hook(objective: RLObjective) -> Any:
+    """The RL objective as a ``SeqilTrainerMixin`` loss hook: an RL step, or — on the BC
+    steps of ``bc_steps`` > 0 — None, so that the trainer's teacher-forcing loss runs. Used
+    by ``seqil train`` (``RLTrainer``) and by ``seqil.callbacks.RLLossCallback``."""
+
+    def hook(trainer: Any, model: torch.nn.Module, inputs: dict[str, Any]) -> Any:
+        index = inputs.pop("example_index", None)
+        step = trainer.state.global_step
+        if objective.step_kind(step) == "bc":
+            objective.stats["bc_step"].append(1.0)
+            return None
+        objective.stats["bc_step"].append(0.0)
+        return objective.loss(model, inputs, index, step)
+
+    return hook
+
+
 class RLTrainer(ImitationTrainer):
-    """``ImitationTrainer`` whose training loss is :class:`RLObjective`'s (BC steps, when
-    ``bc_steps`` > 0, and evaluation losses are teacher forcing)."""
+    """``ImitationTrainer`` with :class:`RLObjective` as its loss hook and its statistics as
+    a log provider (BC steps, when ``bc_steps`` > 0, and evaluation losses are teacher
+    forcing)."""
 
     def __init__(self, *args: Any, prepared: Prepared, rl_config: RLConfig, **kwargs: Any):
         super().__init__(*args, **kwargs)
         self.objective = RLObjective(prepared, rl_config)
-
-    def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
-        inputs = dict(inputs)
-        index = inputs.pop("example_index", None)
-        objective = self.objective
-        if not model.training:  # evaluation loss: plain teacher forcing
-            return super().compute_loss(model, inputs, return_outputs, num_items_in_batch)
-        if objective.step_kind(self.state.global_step) == "bc":
-            objective.stats["bc_step"].append(1.0)
-            return super().compute_loss(model, inputs, return_outputs, num_items_in_batch)
-        objective.stats["bc_step"].append(0.0)
-        loss, outputs = objective.loss(model, inputs, index, self.state.global_step)
-        return (loss, outputs) if return_outputs else loss
-
-    def log(self, logs: dict[str, float], *args: Any, **kwargs: Any) -> None:
-        if "loss" in logs:
-            logs.update(self.objective.pop_stats())
-        super().log(logs, *args, **kwargs)
+        self.set_loss_hook(rl_loss_hook(self.objective))
+        self.add_log_provider(self.objective.pop_stats)
 
 
 def _rows(rollin: Any, rows: slice) -> Any:
     """The roll-in of some rows, trimmed to their own longest output."""
-    from seqil.algorithms.rollin import Rollin
+    from seqil.mdp.rollin import Rollin
 
     lengths = rollin.lengths[rows]
     width = max(1, int(lengths.max())) if lengths.numel() else 1
@@ -608,6 +605,7 @@ __all__ = [
     "RLConfig",
     "RLObjective",
     "RLTrainer",
+    "rl_loss_hook",
     "advantages_from",
     "combined_loss",
     "kl_to_reference",

@@ -44,17 +44,14 @@ from typing import Any
 import torch
 
 from seqil.algorithms.config import ImitationConfig
-from seqil.algorithms.engine import (
-    IGNORE_INDEX,
-    Prepared,
-    check_not_clobbering,
-    finish_run,
-    make_trainer,
-    prepare,
-)
-from seqil.algorithms.rollin import CandidateActions, OracleExpert, roll_in
 from seqil.algorithms.schedules import SCHEDULES, schedule_value
+from seqil.algorithms.setup import Prepared, prepare
+from seqil.algorithms.trainer import finish_run, make_trainer
 from seqil.errors import SeqilError
+from seqil.mdp.actions import CandidateActions
+from seqil.mdp.batching import IGNORE_INDEX
+from seqil.mdp.rollin import OracleExpert, roll_in
+from seqil.runs import check_not_clobbering
 
 LABEL_SOURCES = ("oracle", "reference")
 MODEL_PASSES = ("sequential", "parallel")
@@ -394,6 +391,6 @@ def train(config: ScheduledSamplingConfig) -> dict[str, Any]:
     prepared = prepare(config)
     dataset = prepared.train.select_columns(["input_ids", "labels"])
     hook = MixInputs(prepared, config, seed=config.seed)
-    trainer = make_trainer(prepared, dataset, batch_hook=hook)
+    trainer = make_trainer(prepared, dataset, input_hooks=[hook])
     result = trainer.train()
     return finish_run(prepared, result.global_step, {"final_epsilon": float(hook.last_epsilon)})

@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -19,17 +18,6 @@ from typing import Any
 from seqil.errors import SeqilError
 
 __all__ = ["load_policy", "run_evaluation"]
-
-
-def _run_config(model_dir: str | os.PathLike[str]) -> dict[str, Any]:
-    """The training config saved with a seqil run (``config.seqil.json``), or {}."""
-    path = Path(model_dir) / "config.seqil.json"
-    if not path.is_file():
-        return {}
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as error:
-        raise SeqilError(f"{path}: not valid JSON ({error.msg}, line {error.lineno})") from None
 
 
 def load_policy(model_dir: str, *, trust_remote_code: bool = False) -> tuple[Any, Any]:
@@ -73,10 +61,11 @@ def run_evaluation(
     from seqil.evaluation.evaluate import evaluate_exposure
     from seqil.evaluation.policies import ModelPolicy
     from seqil.evaluation.report import build_report, write_report
+    from seqil.runs import read_run_config
     from seqil.tasks import get_task
 
     started = time.perf_counter()
-    saved = _run_config(model)
+    saved = read_run_config(model)
     task_name = task or saved.get("task")
     if not task_name:
         raise SeqilError(f"{model} is not a seqil run folder (no config.seqil.json): pass --task")

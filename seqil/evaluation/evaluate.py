@@ -26,6 +26,9 @@ import numpy as np
 import torch
 
 from seqil.errors import SeqilError
+from seqil.mdp.actions import TaskActions, state_masks
+from seqil.mdp.batching import length_batches, pad_batch, restore_order, strip_reference
+from seqil.mdp.token_errors import judge_states, teacher_forced_targets
 
 
 @dataclass
@@ -86,15 +89,6 @@ def evaluate_exposure(
     """
     from tqdm.auto import tqdm
 
-    from seqil.algorithms.engine import (
-        TaskActions,
-        length_batches,
-        masked_argmax,
-        pad_batch,
-        restore_order,
-        strip_reference,
-    )
-
     if len(dataset) == 0:
         raise SeqilError("nothing to evaluate: the split is empty")
     if len(dataset) != len(raw):
@@ -124,31 +118,26 @@ def evaluate_exposure(
         # 1. Teacher forcing: state t = reference[:t], t = 0..m (m: the EOS state).
         decoder_tf = torch.cat([torch.full((batch, 1), policy.start_id), references], dim=1)
         logits = policy.logits(input_ids, attention, decoder_tf)[..., :vocab]
-        targets = torch.cat([references, torch.full((batch, 1), pad)], dim=1)
-        targets[torch.arange(batch), ref_lengths] = eos
-        states = torch.arange(targets.shape[1])[None, :] <= ref_lengths[:, None]
+        targets, states = teacher_forced_targets(references, ref_lengths, eos, pad)
         log_probs = torch.log_softmax(logits, dim=-1)
         nll = -log_probs.gather(2, targets.clamp(max=vocab - 1)[..., None])[..., 0]
         nll_sum += float(nll[states].sum())
         nll_count += int(states.sum())
-        tf_actions = masked_argmax(actions, input_ids, references, logits)
-        tf_labels = oracle.label(references, ref_lengths, references, ref_lengths)
-        tf_ok = tf_labels.is_optimal(_fit(tf_actions, tf_labels.num_states, pad))
-        tf_valid = tf_labels.valid
 
-        # 2. Free running: the greedy output, each action judged on its own prefix; an output
-        # cut at the maximum length counts as stopped there.
+        # 2. Free running: the greedy output, each action judged on its own prefix (the same
+        # judge as the learners' dev metrics).
         outputs = policy.greedy(
             input_ids, attention, actions=actions, max_length=max_length, eos_id=eos, pad_id=pad
         )
-        content = torch.tensor([len(o) for o in outputs])
+        judged = judge_states(
+            oracle, actions, input_ids, references, ref_lengths, logits, outputs,
+            eos_id=eos, pad_id=pad,
+        )  # fmt: skip
+        tf_ok, tf_valid = judged.tf_ok, judged.tf_valid
+        fr_valid, fr_labels, content = judged.fr_valid, judged.fr_labels, judged.content
         tokens = pad_batch([o + [eos] for o in outputs], pad)
-        fr_labels = oracle.label(tokens, content, references, ref_lengths)
-        fr_actions = _fit(tokens, fr_labels.num_states, pad)
-        fr_ok = fr_labels.is_optimal(fr_actions)
-        fr_valid = fr_labels.valid
-        fr_wrong = (~fr_ok & fr_valid).numpy()
-        cost = fr_labels.cost_of(fr_actions)
+        fr_wrong = (~judged.fr_ok & fr_valid).numpy()
+        cost = fr_labels.cost_of(judged.fr_actions)
         # Q*(s_t, EOS) at t = |output| is the loss of the output itself.
         losses = fr_labels.eos_cost[torch.arange(batch), content].numpy()
         first = np.where(fr_wrong.any(1), fr_wrong.argmax(1), -1)
@@ -260,8 +249,6 @@ def state_kl(
 ) -> torch.Tensor:
     """[B, T] KL(teacher ‖ policy) at each state, both restricted to the allowed actions
     (the distributions the two would act from)."""
-    from seqil.algorithms.engine import state_masks
-
     _, steps, vocab = policy_logits.shape
     allowed = state_masks(actions, input_ids, prefixes, steps, vocab)
     log_q = torch.log_softmax(policy_logits.masked_fill(~allowed, float("-inf")), -1)
@@ -269,14 +256,6 @@ def state_kl(
     p = log_p.exp()
     terms = torch.where(allowed & (p > 0), p * (log_p - log_q), torch.zeros_like(p))
     return terms.sum(-1).clamp(min=0.0)
-
-
-def _fit(actions: torch.Tensor, states: int, pad: int) -> torch.Tensor:
-    """actions [B, T'] cut or padded to the labels' T + 1 states."""
-    out = torch.full((actions.shape[0], states), pad, dtype=torch.long)
-    width = min(states, actions.shape[1])
-    out[:, :width] = actions[:, :width]
-    return out
 
 
 def _stack(rows: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:

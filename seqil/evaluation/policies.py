@@ -69,7 +69,7 @@ class ModelPolicy:
         self, input_ids: torch.Tensor, attention_mask: torch.Tensor, *, actions: Any,
         max_length: int, eos_id: int, pad_id: int,
     ) -> list[list[int]]:  # fmt: skip
-        from seqil.algorithms.rollin import roll_in
+        from seqil.mdp.rollin import roll_in
 
         device = self.device
         rollin = roll_in(
@@ -92,7 +92,7 @@ class ModelPolicy:
         class TaskMask(LogitsProcessor):
             def __call__(self, decoder_ids: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
                 # decoder_ids start with the decoder-start token, which the mask ignores (pad).
-                allowed = actions(source, decoder_ids[:, 1:].cpu()).to(scores.device)
+                allowed = actions(source.to(decoder_ids.device), decoder_ids[:, 1:])
                 return scores.masked_fill(~allowed[:, : scores.shape[-1]], float("-inf"))
 
         was_training = self.model.training

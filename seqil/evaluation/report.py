@@ -257,7 +257,7 @@ def write_report(
 ) -> Path:
     """Write ``report.json``, ``report.md``, ``predictions.jsonl``, ``error_curves.png`` and
     ``ex_acc_err.png`` into ``out_dir`` (each through a temporary file and a rename)."""
-    from seqil.algorithms.engine import write_json_atomic
+    from seqil.runs import write_json_atomic
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -7,7 +7,7 @@ from collections.abc import Callable
 import pytest
 import torch
 
-from seqil.algorithms.engine import cost_sensitive_loss, soft_cross_entropy, soft_targets
+from seqil.algorithms.losses import cost_sensitive_loss, soft_cross_entropy, soft_targets
 
 
 def _fused_equals_dense(

@@ -14,7 +14,9 @@ import torch
 
 from seqil.algorithms import get_algorithm
 from seqil.algorithms.config import parse_config
-from seqil.algorithms.engine import decode_and_score, prepare, strip_reference
+from seqil.algorithms.setup import prepare
+from seqil.algorithms.trainer import decode_and_score
+from seqil.mdp.batching import strip_reference
 
 TINY = [
     "--max-train-examples", "400",

@@ -7,7 +7,7 @@ import math
 
 import torch
 
-from seqil.algorithms.engine import cost_sensitive_loss, soft_targets
+from seqil.algorithms.losses import cost_sensitive_loss, soft_targets
 
 EOS = 1
 

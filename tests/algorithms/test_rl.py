@@ -180,8 +180,8 @@ def test_learner_configs() -> None:
 
 
 def test_schedules_of_bc_rl_and_mixer(tmp_path: Path) -> None:
-    from seqil.algorithms.engine import prepare
     from seqil.algorithms.rl import RLCollator, RLTrainer
+    from seqil.algorithms.setup import prepare
 
     config = _config("bc_rl", tmp_path / "x", "--rl-steps", "2", "--bc-steps", "1")
     prepared = prepare(config)
@@ -213,8 +213,8 @@ def test_schedules_of_bc_rl_and_mixer(tmp_path: Path) -> None:
 
 
 def test_potential_shaping_returns(tmp_path: Path, reward_module: str) -> None:
-    from seqil.algorithms.engine import prepare
     from seqil.algorithms.rl import RLCollator, RLTrainer
+    from seqil.algorithms.setup import prepare
 
     config = _config(
         "reinforce", tmp_path / "x", "--reward", f"{reward_module}:prefers_one_tag",
@@ -239,8 +239,8 @@ def test_potential_shaping_returns(tmp_path: Path, reward_module: str) -> None:
 # ---------------------------------------------------------------------- the loss's policy
 def _objective(algo: str, out: Path, *extra: str, task: str = "descramble"):
     """(prepared, RLObjective, one training batch) for ``algo`` on ``task``."""
-    from seqil.algorithms.engine import prepare
     from seqil.algorithms.rl import RLCollator, RLObjective
+    from seqil.algorithms.setup import prepare
 
     config = _config(algo, out, *extra, task=task)
     prepared = prepare(config)
@@ -381,7 +381,8 @@ def test_a_reward_for_one_tag_makes_the_policy_emit_it(tmp_path: Path, reward_mo
 
 
 def test_scst_raises_the_reward(tmp_path: Path) -> None:
-    from seqil.algorithms.engine import decode_and_score, prepare
+    from seqil.algorithms.setup import prepare
+    from seqil.algorithms.trainer import decode_and_score
 
     extra = ["--max-steps", "60", "--learning-rate", "0.005", "--reward", "neg_oracle_loss"]
     config = _config("scst", tmp_path / "run", *extra, task="descramble")
@@ -412,8 +413,8 @@ def test_every_rl_learner_runs_and_logs_its_statistics(
 ) -> None:
     import json
 
-    from seqil.algorithms.engine import prepare
     from seqil.algorithms.rl import RLTrainer
+    from seqil.algorithms.setup import prepare
     from seqil.cli.main import main
     from seqil.models import load_model
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from seqil.algorithms.rollin import OracleExpert, roll_in
 from seqil.errors import SeqilError
+from seqil.mdp.rollin import OracleExpert, roll_in
 from seqil.models import build_default_model
 from seqil.oracles import get_oracle
 
@@ -168,7 +168,8 @@ def test_bad_arguments(model, batch) -> None:
 def test_task_candidates_give_the_same_roll_in(task_name) -> None:
     """A task's fixed candidate set (TaskActions) decodes exactly as its full [B, V] mask
     (greedy, the expert mixed in); sampled roll-ins stay inside the mask."""
-    from seqil.algorithms.engine import TaskActions, pad_batch
+    from seqil.mdp.actions import TaskActions
+    from seqil.mdp.batching import pad_batch
     from seqil.tasks import get_task
 
     task = get_task(task_name, max_source_length=12, max_target_length=12)
@@ -226,7 +227,7 @@ def test_per_row_sampling(model, batch) -> None:
 
 
 def test_sample_categorical_matches_the_distribution() -> None:
-    from seqil.algorithms.rollin import sample_categorical
+    from seqil.mdp.rollin import sample_categorical
 
     probs = torch.tensor([[0.0, 0.5, 0.0, 0.3, 0.2], [1.0, 0.0, 0.0, 0.0, 0.0]])
     g = torch.Generator().manual_seed(0)

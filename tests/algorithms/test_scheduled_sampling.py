@@ -10,7 +10,9 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from seqil.algorithms.engine import Collator, Prepared, state_masks
+from seqil.algorithms.data import Collator
+from seqil.algorithms.setup import Prepared
+from seqil.mdp.actions import state_masks
 from seqil.models import build_default_model
 from seqil.tasks import get_task
 

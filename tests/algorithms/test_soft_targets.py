@@ -21,17 +21,12 @@ import yaml
 from seqil.algorithms.aggrevate import AggreVaTeConfig, collect_lols
 from seqil.algorithms.collect import collect
 from seqil.algorithms.config import parse_config
-from seqil.algorithms.engine import (
-    IGNORE_INDEX,
-    Collator,
-    StateActions,
-    cost_sensitive_loss,
-    make_trainer,
-    prepare,
-    rollin_state_masks,
-    soft_cross_entropy,
-    soft_targets,
-)
+from seqil.algorithms.data import Collator
+from seqil.algorithms.losses import cost_sensitive_loss, soft_cross_entropy, soft_targets
+from seqil.algorithms.setup import prepare
+from seqil.algorithms.trainer import make_trainer
+from seqil.mdp.actions import StateActions, rollin_state_actions
+from seqil.mdp.batching import IGNORE_INDEX
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_TAU = next(f.default for f in fields(AggreVaTeConfig) if f.name == "temperature")
@@ -57,9 +52,9 @@ def _targets(prepared, data, temperature: float):
     batch = Collator(prepared.pad_id)(list(data))
     vocab = prepared.model.config.vocab_size
     steps = batch["labels"].shape[1]
-    allowed = rollin_state_masks(
+    allowed = rollin_state_actions(
         prepared.action_mask(), batch["input_ids"], batch["decoder_input_ids"], steps, vocab
-    )
+    ).dense(vocab)
     p = soft_targets(
         batch["cost_ref_tokens"], batch["cost_ref"], batch["cost_other"], batch["cost_eos"],
         vocab, prepared.eos_id, temperature, allowed,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from seqil.algorithms.engine import pad_batch
+from seqil.mdp.batching import pad_batch
 from seqil.tasks import get_task
 
 CASES = {

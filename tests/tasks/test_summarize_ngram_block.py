@@ -128,7 +128,7 @@ def has_repeated_ngram(tokens: list[int], n: int) -> bool:
 def _prepared(out: Path, n: int):
     from seqil.algorithms import get_algorithm
     from seqil.algorithms.config import parse_config
-    from seqil.algorithms.engine import prepare
+    from seqil.algorithms.setup import prepare
 
     config_class, _ = get_algorithm("bc")
     args = [
@@ -141,15 +141,15 @@ def _prepared(out: Path, n: int):
 
 
 def test_greedy_decode_and_evaluate_block_repeats(tmp_path: Path) -> None:
-    from seqil.algorithms.engine import decode_dataset, save_run
     from seqil.evaluation import run_evaluation
+    from seqil.runs import save_run
 
     unblocked = _prepared(tmp_path / "plain", 0)
-    plain = decode_dataset(unblocked, unblocked.eval)
+    plain = unblocked.decode(unblocked.eval)
     assert any(has_repeated_ngram(o, 3) for o in plain)  # the untrained policy repeats itself
     prepared = _prepared(tmp_path / "blocked", 3)
     assert prepared.task.options.no_repeat_ngram_size == 3
-    outputs = decode_dataset(prepared, prepared.eval)
+    outputs = prepared.decode(prepared.eval)
     assert outputs and not any(has_repeated_ngram(o, 3) for o in outputs)
     assert sum(map(len, outputs)) > len(outputs)  # the outputs are not all empty
 

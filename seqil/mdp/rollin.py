@@ -1,4 +1,4 @@
-"""Batched, KV-cached roll-ins: π_i = β π* + (1 − β) π̂ (DESIGN.md §3).
+"""Batched, KV-cached roll-ins: π_i = β π* + (1 − β) π̂.
 
 One encoder pass, then one cached decoder step per token for the whole batch. The learner's
 action is the (masked) greedy or sampled token; the expert's comes from an ``Expert``; with
@@ -10,31 +10,15 @@ tensor operations over the batch.
 from __future__ import annotations
 
 import inspect
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol
 
 import torch
 
 from seqil.errors import SeqilError
+from seqil.mdp.actions import ActionMaskFn, CandidateActions
 
 MIXINGS = ("state", "roll")
-
-ActionMaskFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-
-
-@runtime_checkable
-class CandidateActions(Protocol):
-    """An action mask that also knows, per source, a small fixed set of candidate actions
-    (``seqil.algorithms.engine.TaskActions``): the decoder then scores only those."""
-
-    def __call__(self, source: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor: ...
-
-    def candidates(self, source: torch.Tensor) -> torch.Tensor | None: ...
-
-    def candidate_mask(
-        self, source: torch.Tensor, prefix: torch.Tensor, candidates: torch.Tensor
-    ) -> torch.Tensor: ...
 
 
 class Expert(Protocol):
@@ -97,6 +81,11 @@ class Rollin:
     def content_lengths(self) -> torch.Tensor:
         """[B] output lengths without the final EOS."""
         return self.lengths - self.finished.long()
+
+    def outputs(self) -> list[list[int]]:
+        """Each row's output token ids without the final EOS (one copy to the host)."""
+        content = self.content_lengths().tolist()
+        return [row[:n] for row, n in zip(self.tokens.tolist(), content, strict=True)]
 
 
 class _CandidateHead(torch.nn.Module):
@@ -309,3 +298,36 @@ def roll_in(
     if was_training:
         model.train()
     return Rollin(tokens=tokens, lengths=lengths, from_expert=from_expert, finished=finished)
+
+
+def decode_dataset(
+    model: torch.nn.Module,
+    actions: ActionMaskFn | None,
+    dataset: Any,
+    *,
+    max_length: int,
+    eos_id: int,
+    pad_id: int,
+    batch_size: int,
+    desc: str = "decoding",
+    progress: bool = True,
+    **rollin_options: Any,
+) -> list[list[int]]:
+    """Free-running (greedy, masked) outputs for every row of an encoded split, EOS
+    stripped, in dataset order; decoded in batches of similar target length on the model's
+    device (``rollin_options`` go to :func:`roll_in`)."""
+    from tqdm.auto import tqdm
+
+    from seqil.mdp.batching import length_batches, pad_batch, restore_order
+
+    device = next(model.parameters()).device
+    outputs: list[list[int]] = []
+    batches = length_batches(dataset, batch_size)
+    for index in tqdm(batches, desc=desc, leave=False, disable=not progress):
+        input_ids = pad_batch(dataset[index]["input_ids"], pad_id).to(device)
+        rollin = roll_in(
+            model, input_ids, (input_ids != pad_id).long(), max_length=max_length,
+            eos_id=eos_id, pad_id=pad_id, action_mask=actions, **rollin_options,
+        )  # fmt: skip
+        outputs.extend(rollin.outputs())
+    return restore_order(batches, outputs)

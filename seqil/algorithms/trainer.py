@@ -1,0 +1,224 @@
+"""The learners' Trainer, and how every run ends: a free-running dev evaluation, saved.
+
+``ImitationTrainer`` is a ``Seq2SeqTrainer`` with seqil's hooks (``SeqilTrainerMixin``) whose
+default loss trains a whole trajectory per example: hard labels (the oracle's action at every
+position, cross-entropy summed over tokens) or, when the batch carries a cost table, the
+cost-sensitive soft targets of ``seqil.algorithms.losses``. ``finish_run`` decodes the dev
+split greedily through the MDP layer, scores it (task metrics, oracle loss, TF / FR error)
+and writes the run folder with ``seqil.runs.save_run``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from transformers import Seq2SeqTrainer
+
+from seqil.algorithms.data import Collator
+from seqil.algorithms.hooks import InputHook, LogProvider, LossHook, SeqilTrainerMixin
+from seqil.algorithms.losses import SOFT_TEMPERATURE, cost_sensitive_loss
+from seqil.algorithms.setup import Prepared
+from seqil.errors import SeqilError
+from seqil.mdp.actions import rollin_state_actions
+from seqil.mdp.batching import IGNORE_INDEX, strip_reference
+from seqil.mdp.token_errors import token_errors
+from seqil.runs import push_run, save_run
+
+
+class ImitationTrainer(SeqilTrainerMixin, Seq2SeqTrainer):
+    """A ``Seq2SeqTrainer`` that trains on roll-ins and, when present, soft targets.
+
+    Args (beyond the Trainer's):
+        soft_temperature: τ of the soft targets built from the batch's cost table, in units
+            of each state's smallest non-zero cost gap (``soft_targets``).
+        eos_id: the EOS id (the column of ``cost_eos``).
+        actions: the task's action constraint (``Prepared.action_mask()``, a
+            ``TaskActions``): the soft targets live on each state's allowed actions only.
+            Required for batches with a cost table; the hard-label path never uses it.
+        input_hooks, loss_hook, log_providers: installed through
+            :class:`~seqil.algorithms.hooks.SeqilTrainerMixin` (scheduled sampling rewrites
+            decoder inputs with an input hook; the RL learners' objective is a loss hook).
+    """
+
+    def __init__(
+        self,
+        *args: Any,
+        soft_temperature: float = SOFT_TEMPERATURE,
+        eos_id: int = 1,
+        actions: Any = None,
+        input_hooks: Sequence[InputHook] = (),
+        loss_hook: LossHook | None = None,
+        log_providers: Sequence[LogProvider] = (),
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(*args, **kwargs)
+        if soft_temperature <= 0:
+            raise SeqilError(f"soft_temperature must be > 0, got {soft_temperature}")
+        self.soft_temperature = soft_temperature
+        self.eos_id = eos_id
+        self.actions = actions
+        self.seqil_input_hooks = list(input_hooks)
+        self.seqil_loss_hook = loss_hook
+        self.seqil_log_providers = list(log_providers)
+
+    def base_loss(
+        self,
+        model: torch.nn.Module,
+        inputs: dict[str, Any],
+        return_outputs: bool = False,
+        num_items_in_batch: Any = None,
+    ):
+        """Hard labels: token-summed cross-entropy; a cost table: the soft-target loss."""
+        cost_keys = ("cost_ref_tokens", "cost_ref", "cost_other", "cost_eos")
+        if "cost_ref" not in inputs:
+            for key in cost_keys:
+                inputs.pop(key, None)
+            if num_items_in_batch is None or not model.training:
+                return super().base_loss(model, inputs, return_outputs, num_items_in_batch)
+            return self._token_sum_loss(model, inputs, return_outputs, num_items_in_batch)
+        costs = [inputs.pop(key) for key in cost_keys]
+        labels = inputs.pop("labels")
+        decoder_input_ids = inputs.pop("decoder_input_ids", None)
+        if decoder_input_ids is None:
+            decoder_input_ids = self.accelerator.unwrap_model(
+                model
+            ).prepare_decoder_input_ids_from_labels(labels=labels.clamp(min=0))
+        if self.actions is None:
+            raise SeqilError(
+                "cost-sensitive targets live on the task's allowed actions: build the trainer "
+                "with actions=prepared.action_mask() (make_trainer does)"
+            )
+        outputs = model(**inputs, decoder_input_ids=decoder_input_ids)
+        logits = outputs.logits
+        # The allowed actions of every state t = decoder_input_ids[:, 1 : t + 1], built on
+        # the CPU from the task's masks (the candidate form where it has one, else [B, T, V]).
+        allowed = rollin_state_actions(
+            self.actions, inputs["input_ids"], decoder_input_ids, logits.shape[1], logits.shape[2]
+        )
+        loss = cost_sensitive_loss(
+            logits, *costs, self.eos_id, self.soft_temperature, labels != IGNORE_INDEX, allowed
+        )
+        return (loss, outputs) if return_outputs else loss
+
+    def _token_sum_loss(
+        self, model: torch.nn.Module, inputs: dict[str, Any], return_outputs: bool, count: Any
+    ):
+        """Cross-entropy summed over the batch's label tokens, divided by ``count`` — the
+        Trainer's ``num_items_in_batch``: the label tokens of every gradient-accumulation
+        micro-batch and, with ``average_tokens_across_devices``, of every rank.
+
+        The Trainer would pass ``count`` to the model, but T5 (transformers 5) accepts and
+        ignores it, so each rank would average its own tokens and then be scaled by the
+        number of processes. With the sum / global count here, DDP's gradient mean equals
+        one process on the global batch (tested), and gradient accumulation is exact.
+        """
+        labels = inputs.pop("labels")
+        if inputs.get("decoder_input_ids") is None:
+            inputs["decoder_input_ids"] = self.accelerator.unwrap_model(
+                model
+            ).prepare_decoder_input_ids_from_labels(labels=labels)
+        outputs = model(**inputs)
+        logits = outputs.logits
+        loss = torch.nn.functional.cross_entropy(
+            logits.float().reshape(-1, logits.shape[-1]),
+            labels.reshape(-1).to(logits.device),
+            ignore_index=IGNORE_INDEX,
+            reduction="sum",
+        )
+        loss = loss / torch.as_tensor(count, device=loss.device, dtype=loss.dtype)
+        if self.args.average_tokens_across_devices:
+            loss = loss * self.accelerator.num_processes  # undone by DDP's gradient mean
+        return (loss, outputs) if return_outputs else loss
+
+
+def make_trainer(
+    prepared: Prepared,
+    train_dataset: Any,
+    *,
+    args: Any = None,
+    callbacks: list[Any] | None = None,
+    **kwargs: Any,
+) -> ImitationTrainer:
+    """An ``ImitationTrainer`` on ``train_dataset`` with the engine's collator and the
+    task's allowed actions (for soft targets; ``actions=`` in ``kwargs`` overrides them)."""
+    kwargs.setdefault("actions", prepared.action_mask())
+    return ImitationTrainer(
+        model=prepared.model,
+        args=args or prepared.config,
+        train_dataset=train_dataset,
+        data_collator=Collator(prepared.pad_id),
+        processing_class=prepared.tokenizer,
+        callbacks=callbacks,
+        eos_id=prepared.eos_id,
+        **kwargs,
+    )
+
+
+def evaluate_policy(
+    prepared: Prepared, dataset: Any = None, raw: Any = None
+) -> tuple[dict[str, float], list[dict[str, Any]]]:
+    """Greedy free-running decode of the evaluation split.
+
+    Returns the metrics — the task's, the mean oracle loss and the teacher-forced vs
+    free-running per-token error (``tf_error``, ``fr_error``, ``error_gap``) — and one record
+    per example (source, prediction, references, oracle loss) for paired comparisons.
+    """
+    dataset = prepared.eval if dataset is None else dataset
+    raw = prepared.eval_raw if raw is None else raw
+    outputs = prepared.decode(dataset)
+    predictions = [prepared.task.decode(o, prepared.tokenizer) for o in outputs]
+    references = [list(r) for r in raw["references"]]
+    metrics = dict(prepared.task.compute_metrics(predictions, references))
+    refs = [strip_reference(x, prepared.eos_id, prepared.pad_id) for x in dataset["labels"]]
+    losses = [float(prepared.oracle.loss(o, r)) for o, r in zip(outputs, refs, strict=True)]
+    metrics["oracle_loss"] = float(sum(losses) / max(len(losses), 1))
+    scores = prepared.task.token_scores(outputs, refs)
+    for name, values in scores.items():
+        metrics[name] = float(sum(values) / max(len(values), 1))
+    metrics.update(
+        token_errors(
+            prepared.model,
+            prepared.action_mask(),
+            prepared.oracle,
+            dataset,
+            outputs,
+            eos_id=prepared.eos_id,
+            pad_id=prepared.pad_id,
+            batch_size=prepared.config.per_device_eval_batch_size,
+        )  # fmt: skip
+    )
+    metrics["examples"] = float(len(outputs))
+    records = [
+        {"source": src, "prediction": pred, "references": refs_, "oracle_loss": loss}
+        for src, pred, refs_, loss in zip(
+            raw["source"], predictions, references, losses, strict=True
+        )
+    ]
+    for name, values in scores.items():
+        for record, value in zip(records, values, strict=True):
+            record[name] = value
+    return metrics, records
+
+
+def decode_and_score(prepared: Prepared, dataset: Any = None, raw: Any = None) -> dict[str, float]:
+    """The metrics of :func:`evaluate_policy` alone."""
+    return evaluate_policy(prepared, dataset, raw)[0]
+
+
+def finish_run(
+    prepared: Prepared, train_steps: int, extra: dict[str, float] | None = None
+) -> dict[str, float]:
+    """Evaluate the trained policy, save the run folder, return the metrics."""
+    from seqil.algorithms.distributed import barrier, is_main
+
+    metrics, records = evaluate_policy(prepared)
+    metrics["train_steps"] = float(train_steps)
+    metrics.update(extra or {})
+    if is_main():  # under DDP every rank evaluates the same policy; rank 0 saves
+        out = save_run(prepared, prepared.config.output_dir, metrics, records)
+        if getattr(prepared.config, "push_to_hub", False):
+            push_run(prepared.config, out)
+    barrier()
+    return metrics
