@@ -33,6 +33,11 @@ kendall_tau               ``kendall_tau`` (mean, −1..1)          max over refe
 
 The reference libraries (rouge_score, sacrebleu, nltk, seqeval) are imported only when a
 metric that needs them is built, so importing this package is cheap.
+
+Hugging Face doors: ``evaluate_module(name, **options)`` is every metric as an ``evaluate``
+module loaded from this package (``evaluate.load(evaluate_module_path(name))``, no hub;
+``evaluate`` is imported only then), and ``compute_metrics_for(task, tokenizer)`` is a
+Trainer's ``compute_metrics`` reporting a task's metrics.
 """
 
 from __future__ import annotations
@@ -44,9 +49,11 @@ from typing import Any
 
 from seqil.errors import SeqilError, UnknownNameError
 from seqil.metrics.base import Metric
+from seqil.metrics.hf import evaluate_module, evaluate_module_path
 from seqil.metrics.ordering import ExactMatchMetric, KendallTauMetric, kendall_tau
 from seqil.metrics.tagging import SpanF1Metric, SpanMarginMetric, TokenAccuracyMetric
 from seqil.metrics.text import BleuMetric, ChrfMetric, GleuMetric, RougeMetric
+from seqil.metrics.trainer import compute_metrics_for
 
 _REGISTRY: dict[str, Callable[..., Metric]] = {
     "rouge1": partial(RougeMetric, "rouge1"),
@@ -99,6 +106,9 @@ __all__ = [
     "SpanF1Metric",
     "SpanMarginMetric",
     "TokenAccuracyMetric",
+    "compute_metrics_for",
+    "evaluate_module",
+    "evaluate_module_path",
     "get_metric",
     "kendall_tau",
     "list_metrics",

@@ -1,0 +1,1 @@
+"""seqil's ``gleu`` evaluate module (a package, so that wheels ship its script)."""

@@ -1,0 +1,1 @@
+"""seqil's ``kendall_tau`` evaluate module (a package, so that wheels ship its script)."""

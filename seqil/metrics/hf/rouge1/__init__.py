@@ -1,0 +1,1 @@
+"""seqil's ``rouge1`` evaluate module (a package, so that wheels ship its script)."""

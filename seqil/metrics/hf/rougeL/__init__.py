@@ -1,0 +1,1 @@
+"""seqil's ``rougeL`` evaluate module (a package, so that wheels ship its script)."""

@@ -1,0 +1,1 @@
+"""seqil's ``span_margin`` evaluate module (a package, so that wheels ship its script)."""

@@ -1,0 +1,1 @@
+"""seqil's ``token_accuracy`` evaluate module (a package, so that wheels ship its script)."""
