@@ -8,7 +8,7 @@ Data (seeded): B references of L random tokens, and B roll-ins of L tokens that 
 reference with 30 % of the positions replaced by random tokens (a learner's roll-in is
 usually close to, but not, the reference; the dynamic programs cost the same either way).
 
-Comparisons, all measured in this one run (DESIGN.md §6: absolute times on shared CPUs
+Comparisons, all measured in this one run (docs/design.md §9: absolute times on shared CPUs
 drift, ratios are what to read):
 
 1. ``Oracle.label`` on the whole batch (all B·(L+1) states) vs the same dynamic program in

@@ -1,4 +1,4 @@
-"""AggreVaTe / AggreVaTeD and LOLS: imitation by the expert's cost-to-go (DESIGN.md §3).
+"""AggreVaTe / AggreVaTeD and LOLS: imitation by the expert's cost-to-go (docs/design.md §4.6).
 
 AggreVaTe (Ross and Bagnell 2014) rolls in with the learner (or a mixture β_i π* +
 (1 − β_i) π̂_i, as DAgger does) and minimises the expert's cost-to-go Q*(s, a) at the

@@ -1,4 +1,4 @@
-"""Behaviour cloning = teacher forcing on the references (DESIGN.md §3).
+"""Behaviour cloning = teacher forcing on the references (docs/design.md §4.3).
 
 J_BC(π) = E_{s∼d_π*}[ℓ(π(s), π*(s))]: the policy only ever sees expert prefixes, so at test
 time it meets its own (exposure bias; Ross & Bagnell 2010 bound the cost by O(εT²)).

@@ -1,4 +1,4 @@
-"""BC-regularised RL: RL steps interleaved with behaviour-cloning steps (DESIGN.md §3).
+"""BC-regularised RL: RL steps interleaved with behaviour-cloning steps (docs/design.md §4.8).
 
 The seed talk's finding to reproduce: interleaving teacher-forcing updates with the RL
 updates helps whatever the task and algorithm. Every cycle is ``rl_steps`` self-critical

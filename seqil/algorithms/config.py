@@ -21,8 +21,8 @@ from transformers.trainer_utils import SaveStrategy
 from transformers.training_args import OptimizerNames
 
 from seqil.errors import SeqilError
-
-TOKENIZER_KINDS = ("word", "bpe")
+from seqil.models.tokenizer import TOKENIZER_KINDS
+from seqil.tasks import list_tasks
 
 C = TypeVar("C", bound="ImitationConfig")
 
@@ -33,7 +33,7 @@ class ImitationConfig(Seq2SeqTrainingArguments):
 
     algo: str = field(default="bc", metadata={"help": "the learner (set by `seqil train --algo`)"})
     task: str = field(
-        default="descramble", metadata={"help": "the task: ner, descramble or summarize"}
+        default="descramble", metadata={"help": f"the task: {', '.join(list_tasks())}"}
     )
     data: str | None = field(
         default=None,
@@ -110,8 +110,6 @@ class ImitationConfig(Seq2SeqTrainingArguments):
     )
 
     def __post_init__(self) -> None:
-        from seqil.tasks import list_tasks
-
         if self.task not in list_tasks():
             raise SeqilError(f"task: unknown task {self.task!r}; expected one of {list_tasks()}")
         self.task_kwargs()  # validates the JSON and the option names early

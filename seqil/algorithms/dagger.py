@@ -1,4 +1,4 @@
-"""DAgger: dataset aggregation (Ross, Gordon and Bagnell 2011; DESIGN.md §3).
+"""DAgger: dataset aggregation (Ross, Gordon and Bagnell 2011; docs/design.md §4.4).
 
 For round i = 0 … N−1:
 

@@ -1,4 +1,4 @@
-"""GNMT's mixed objective (Wu et al. 2016, eq. 9; DESIGN.md §3).
+"""GNMT's mixed objective (Wu et al. 2016, eq. 9; docs/design.md §4.8).
 
 O = α O_ml + O_rl, i.e. L = α L_ml + L_rl, with α = 0.017 and a GLEU reward; the baseline is
 the mean reward of the batch's samples (Wu et al. subtract the mean over samples).

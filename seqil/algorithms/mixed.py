@@ -1,4 +1,4 @@
-"""Mixed ML + RL (Paulus, Xiong and Socher 2017, eq. 16; DESIGN.md §3).
+"""Mixed ML + RL (Paulus, Xiong and Socher 2017, eq. 16; docs/design.md §4.8).
 
 L = γ L_rl + (1 − γ) L_ml with L_rl self-critical (eq. 15) and L_ml teacher forcing; they
 used γ = 0.9984 with a ROUGE-L reward. γ = 0 is maximum likelihood, γ = 1 pure SCST.

@@ -1,4 +1,4 @@
-"""MIXER (Ranzato, Chopra, Auli and Zaremba 2016; DESIGN.md §3).
+"""MIXER (Ranzato, Chopra, Auli and Zaremba 2016; docs/design.md §4.8).
 
 For a reference of m tokens: teacher forcing (cross-entropy) on the first m − Δ, then the
 policy samples the rest and REINFORCE trains those tokens on the sequence reward; Δ grows

@@ -1,4 +1,4 @@
-"""REINFORCE with a moving-average baseline (Williams 1992; DESIGN.md §3).
+"""REINFORCE with a moving-average baseline (Williams 1992; docs/design.md §4.8).
 
 ∇L = −E_{y^s∼π}[(r(y^s) − b) ∇ log π(y^s | x)], b ← m·b + (1 − m)·mean_batch(r). The
 sampling, rewards and loss live in ``rl.py``; this module only fixes the defaults.

@@ -1,4 +1,4 @@
-"""Sequence-level rewards for the RL learners (DESIGN.md §1, §3).
+"""Sequence-level rewards for the RL learners (docs/design.md §2.4, §4.9).
 
 A reward scores finished outputs. Built in, by name:
 

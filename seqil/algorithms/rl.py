@@ -1,4 +1,4 @@
-"""Sequence-level RL and mixed ML + RL on the shared engine (DESIGN.md §3).
+"""Sequence-level RL and mixed ML + RL on the shared engine (docs/design.md §4.8).
 
 Every RL learner (``reinforce``, ``scst``, ``mixed``, ``gnmt_mixed``, ``mixer``, ``bc_rl``)
 is this trainer with other settings. A training step:
@@ -383,7 +383,7 @@ class RLObjective:
         # 4. The policy's (masked) log-probabilities of its own samples, under the state the
         # sampler had: roll_in decodes in eval mode, so the scoring pass runs in eval mode
         # too (no dropout; gradients kept) — with dropout on it would score another policy
-        # and the gradient would be for that one (DESIGN.md §3).
+        # and the gradient would be for that one (docs/design.md §4.8).
         start = torch.full((batch, 1), self._start_id(model), dtype=torch.long, device=device)
         decoder_inputs = torch.cat([start, tokens[:, :-1]], dim=1)
         with sampler_mode(model):

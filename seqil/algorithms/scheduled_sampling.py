@@ -1,10 +1,10 @@
-"""Scheduled sampling (Bengio, Vinyals, Jaitly and Shazeer 2015; DESIGN.md §3).
+"""Scheduled sampling (Bengio, Vinyals, Jaitly and Shazeer 2015; docs/design.md §4.7).
 
 Online, per token: at training step i each decoder input is the gold token with
 probability ε_i and the model's own prediction otherwise, ε_i decaying on one of the
 schedules of ``schedules.py``. The loss is one teacher-forced pass over the mixed inputs.
 
-The model's tokens are those the test-time decoder would emit (DESIGN.md §3): the greedy
+The model's tokens are those the test-time decoder would emit (docs/design.md §4.7): the greedy
 action in eval mode (dropout off, no gradient) under the task's action mask, where the mask
 is that of the *mixed* prefix built so far. On bag-constrained descrambling a word already
 used in the mixed prefix is never chosen again, so every decoder input is a state the MDP

@@ -1,4 +1,4 @@
-"""Mixing schedules β_i (DAgger) and ε_i (scheduled sampling), DESIGN.md §3.
+"""Mixing schedules β_i (DAgger) and ε_i (scheduled sampling), docs/design.md §4.5.
 
 β_i is the expert's share in round i (or ε_i the probability of feeding the gold token at
 training step i). All schedules start at ``start`` for i = 0:

@@ -1,4 +1,4 @@
-"""Self-critical sequence training (Rennie et al. 2017, eq. 7; DESIGN.md §3).
+"""Self-critical sequence training (Rennie et al. 2017, eq. 7; docs/design.md §4.8).
 
 ∇L = −(r(y^s) − r(ŷ_greedy)) ∇ log π(y^s | x): the baseline is the reward the policy gets
 at test time (its own greedy decode of the same input), so only samples that beat greedy

@@ -10,10 +10,13 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-TASKS = ("ner", "descramble", "summarize")
-
 
 def _build_parser() -> argparse.ArgumentParser:
+    # Both registries are plain dicts: naming them costs no torch / transformers import.
+    from seqil.algorithms import list_algorithms
+    from seqil.tasks import list_tasks
+
+    tasks = list_tasks()
     parser = argparse.ArgumentParser(
         prog="seqil",
         description="Sequence generation as imitation learning: token-level MDPs, expert "
@@ -24,8 +27,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
     train = sub.add_parser(
         "train",
-        help="train a policy with a learner (bc, dagger, scheduled_sampling, aggrevate, "
-        "reinforce, scst, mixed, gnmt_mixed, mixer, bc_rl)",
+        help=f"train a policy with a learner ({', '.join(list_algorithms())})",
         description="Train a policy. Any config field is an option (--learning-rate 3e-4, "
         "--rounds 6 …); see `seqil train --algo ALGO --help` for the learner's fields. "
         "Sources are applied in order: the learner's defaults, --config YAML, the command line.",
@@ -107,7 +109,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "through each task's gymnasium environment on its embedded default data, and print "
         "the task metrics each reaches.",
     )
-    rollout.add_argument("--tasks", default=",".join(TASKS), help="comma-separated task names")
+    rollout.add_argument("--tasks", default=",".join(tasks), help="comma-separated task names")
     rollout.add_argument("--episodes", type=int, default=100, help="episodes per task, policy")
     rollout.add_argument("--split", default="validation", help="split to draw episodes from")
     rollout.add_argument("--seed", type=int, default=0, help="random seed")
@@ -117,7 +119,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "data",
         help="load a task's data (default, local path or hub name) and show a few examples",
     )
-    data.add_argument("--task", required=True, help=f"one of {', '.join(TASKS)}")
+    data.add_argument("--task", required=True, help=f"one of {', '.join(tasks)}")
     data.add_argument("--data", default=None, help="a local file or folder (default: embedded)")
     data.add_argument("--dataset", default=None, help="a Hugging Face hub data set name")
     data.add_argument("--split", default="train", help="train, validation or test")

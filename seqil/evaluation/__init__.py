@@ -1,4 +1,4 @@
-"""Exposure-bias evaluation: how much worse a policy does on its own prefixes (DESIGN.md §4).
+"""Exposure-bias evaluation: how much worse a policy does on its own prefixes (docs/design.md §5).
 
 - :mod:`seqil.evaluation.exposure`: the figures as pure functions of per-state errors;
 - :mod:`seqil.evaluation.evaluate`: the batched teacher-forced / free-running / beam passes;

@@ -1,4 +1,4 @@
-"""Evaluate a policy for exposure bias on one split (DESIGN.md §4).
+"""Evaluate a policy for exposure bias on one split (docs/design.md §5.2).
 
 One pass over the split in batches of similar target length:
 

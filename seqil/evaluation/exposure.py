@@ -1,4 +1,4 @@
-"""Exposure-bias figures from per-state errors (DESIGN.md §4), as pure functions.
+"""Exposure-bias figures from per-state errors (docs/design.md §5.3), as pure functions.
 
 Every function takes per-state errors of N examples as two arrays of equal shape [N, T]:
 ``errors`` (0-1 disagreement with the oracle, or a per-step divergence such as KL to a

@@ -12,7 +12,7 @@ if TYPE_CHECKING:
 
 
 def _check_local(name_or_path: str | os.PathLike) -> str:
-    from seqil.tasks.io import looks_like_path
+    from seqil.paths import looks_like_path
 
     text = os.fspath(name_or_path)
     expanded = os.path.expanduser(text)

@@ -1,4 +1,4 @@
-"""The offline default policy: a tiny T5 built from a config (DESIGN.md §1).
+"""The offline default policy: a tiny T5 built from a config (docs/design.md §2.5).
 
 No download: the weights are freshly initialised, the vocabulary is the task tokenizer's.
 With the defaults below a vocabulary of V words gives 64·V embedding parameters (shared by

@@ -1,4 +1,4 @@
-"""Tokenizers trained on a task's own text with the ``tokenizers`` library (DESIGN.md §1).
+"""Tokenizers trained on a task's own text with the ``tokenizers`` library (docs/design.md §2.5).
 
 Every tokenizer made here has the same special tokens at the same ids, ``<pad>`` = 0,
 ``</s>`` = 1 (EOS) and ``<unk>`` = 2, and a post-processor that appends ``</s>`` to every

@@ -1,4 +1,4 @@
-"""Expert oracles: ``get_oracle(name, eos_id, **options)`` and ``list_oracles()`` (DESIGN.md §2).
+"""Expert oracles: ``get_oracle(name, eos_id, **options)`` and ``list_oracles()`` (docs/design.md §3).
 
 Every oracle works on lists / tensors of token ids and offers the per-example API
 (``loss``, ``cost_to_go``, ``optimal_actions``, ``other_is_optimal``, ``state_costs``,

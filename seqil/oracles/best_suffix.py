@@ -1,7 +1,7 @@
 """Approximate best-suffix oracles for BLEU, GLEU and ROUGE-2 (SEARNN, Leblond et al. 2018).
 
 These metrics have no cheap exact cost-to-go, so Q* is approximated as in SEARNN's roll-outs
-with the reference (Leblond et al., ICLR 2018; DESIGN.md §2): after the candidate token a,
+with the reference (Leblond et al., ICLR 2018; docs/design.md §3.9): after the candidate token a,
 try every suffix of the reference and keep the best:
 
     Q̃(s, a) = min_{σ = 0..m} ℓ(ŷ_<t · a · y*_{m−σ+1..m}, y*),    Q̃(s, EOS) = ℓ(ŷ_<t, y*).

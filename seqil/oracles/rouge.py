@@ -1,4 +1,4 @@
-"""Exact ROUGE-L and ROUGE-1 oracles on token ids (DESIGN.md §2).
+"""Exact ROUGE-L and ROUGE-1 oracles on token ids (docs/design.md §3.7, §3.8).
 
 Both use one reference, sentence level, no stemming: the metric is computed on token ids.
 Empty sequences: score 1 when hypothesis and reference are both empty, 0 when only one is.
@@ -13,9 +13,9 @@ and p = t. Any common subsequence of ŷ_<t·c and y* splits at some k, so
 LCS ≤ L_k + min(|c|, m − k); for fixed k the ratio grows with |c| up to m − k (L_k ≤ p <
 p + β²m), hence the best completion is y*_>k for the best k and
 
-    V*(s) = max_k F(k),   F(k) = (1 + β²)(L_k + m − k) / (p + m − k + β² m)   (DESIGN.md).
+    V*(s) = max_k F(k),   F(k) = (1 + β²)(L_k + m − k) / (p + m − k + β² m)   (docs/design.md §3.7).
 
-DESIGN.md stops at "next token y*_{k*+1}"; the exact Q* of every token follows from the LCS
+The rule "next token y*_{k*+1}" alone does not give every token's Q*; it follows from the LCS
 row after appending a: L'_k = max(L_k, max_{j ≤ k, y*_j = a} L_{j−1} + 1). Completing the
 second branch with y*_>j dominates every k ≥ j, so
 
@@ -24,7 +24,7 @@ second branch with y*_>j dominates every k ≥ j, so
     Q*(s, EOS) = 1 − F(m).
 
 So the optimal set is {y*_{k+1} : k ∈ argmax F, k < m} ∪ {EOS if F(m) is maximal}: the
-DESIGN.md formula, with every tie included. F_other < max_k F(k) whenever m > 0, so a token
+rule of docs/design.md §3.7, with every tie included. F_other < max_k F(k) whenever m > 0, so a token
 outside the reference is optimal only for an empty reference and a non-empty prefix (all
 completions then score 0).
 
@@ -34,11 +34,11 @@ ROUGE-1 (clipped unigram overlap O = Σ_v min(count_ŷ(v), count_y*(v))):
   reference unigrams still unmatched, emitting all of them is best (each raises the ratio), so
   V* = (1 + β²) m / (p + U + β² m). A still-unmatched reference token keeps V*; any other
   token ("wasted") gives (1 + β²) m / (p + 1 + U + β² m) < V*; EOS gives
-  (1 + β²) O_p / (p + β² m), which equals V* iff U = 0. This is DESIGN.md's rule, exactly.
+  (1 + β²) O_p / (p + β² m), which equals V* iff U = 0. This is the rule of docs/design.md §3.8, exactly.
 - variant "recall": R = O / m ignores length, so after ANY token the remaining unigrams can
   still be emitted: Q*(s, a) = 0 for every a ≠ EOS (m > 0), and EOS is optimal iff U = 0.
   Brute force confirms that every token (reference or not) is optimal here, not only the
-  unmatched unigrams DESIGN.md names, so the recall variant gives learners no signal beyond
+  still-unmatched unigrams of the "f" rule (docs/design.md §3.8), so the recall variant gives learners no signal beyond
   "do not stop early"; ``other_is_optimal`` is True in every state with m > 0.
 """
 

@@ -24,7 +24,8 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from seqil.errors import SeqilError
-from seqil.tasks.io import Source, as_local_paths, normalize_split
+from seqil.paths import Source, as_local_paths
+from seqil.tasks.io import normalize_split
 
 if TYPE_CHECKING:
     import datasets
@@ -93,13 +94,16 @@ def make_dataset(
 class Task(abc.ABC):
     """One NLP task as a token-level MDP. Build it with :func:`seqil.tasks.get_task`.
 
-    Subclasses set ``name``, ``oracle_name``, ``metric_names``, ``Options`` and
-    ``split_suffixes`` and implement the loaders and :meth:`_step_mask`.
+    Subclasses set ``name``, ``oracle_name``, ``metric_names``, ``default_reward``,
+    ``Options`` and ``split_suffixes`` and implement the loaders and :meth:`_step_mask`.
     """
 
     name: ClassVar[str]
     oracle_name: ClassVar[str]
     metric_names: ClassVar[tuple[str, ...]]
+    default_reward: ClassVar[str] = "neg_oracle_loss"
+    """The RL reward spec (``seqil.algorithms.rewards``) aligned with the task's headline
+    metric: what the RL learners and the fine-tuning recipe use unless told otherwise."""
     Options: ClassVar[type[TaskOptions]] = TaskOptions
     split_suffixes: ClassVar[tuple[str, ...]] = ()
     """File extensions of the split files in a data directory (``train.conll`` …)."""

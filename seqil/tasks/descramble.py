@@ -148,6 +148,7 @@ class DescrambleTask(Task):
 
     name = "descramble"
     oracle_name = "kendall_tau"
+    default_reward = "neg_oracle_loss"
     metric_names = ("bleu", "kendall_tau", "exact_match")
     Options = DescrambleOptions
     split_suffixes = (".txt", ".text", ".tok", "")

@@ -1,4 +1,4 @@
-"""Readers for the local data formats (DESIGN.md §5) and the split / path conventions.
+"""Readers for the local data formats (docs/design.md §6.2) and the split conventions.
 
 Every reader reports malformed input as :class:`seqil.errors.DataFormatError` naming the file
 and the line (or row) and what was expected; the task modules turn what they read into
@@ -11,7 +11,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
 import random
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -19,9 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from seqil.errors import DataFormatError, SeqilError, UnknownNameError
-
-PathLike = str | os.PathLike
-Source = PathLike | Sequence[PathLike]
+from seqil.paths import PathLike
 
 # ---------------------------------------------------------------------------- splits
 
@@ -59,54 +56,6 @@ def normalize_split(split: str) -> str:
     if key not in SPLIT_ALIASES:
         raise UnknownNameError("split", split, SPLIT_ALIASES)
     return SPLIT_ALIASES[key]
-
-
-# ---------------------------------------------------------------------------- paths
-
-# Extensions of data files: a name ending in one is a local path, never a hub name.
-DATA_SUFFIXES = (
-    ".txt", ".conll", ".conllu", ".iob", ".iob2", ".bio", ".bioes", ".tsv", ".csv", ".json",
-    ".jsonl", ".pos", ".neg", ".text", ".tok",
-)  # fmt: skip
-
-
-def looks_like_path(source: str) -> bool:
-    """Whether a string that does not exist locally was still meant as a local path.
-
-    Hub names are ``name`` or ``owner/name``; anything absolute, starting with ``.`` or ``~``,
-    with a backslash, with more than one ``/`` or with a data-file extension is a path, so a
-    typo in a path gives "no such file" instead of a confusing hub error.
-    """
-    text = str(source)
-    return (
-        os.path.isabs(text)
-        or text.startswith((".", "~"))
-        or "\\" in text
-        or text.count("/") > 1
-        or text.lower().endswith(DATA_SUFFIXES)
-    )
-
-
-def as_local_paths(source: Source) -> list[Path] | None:
-    """The local paths ``source`` names, or None when it is a hub name.
-
-    Raises SeqilError for a path-like string (or any element of a list) that does not exist.
-    """
-    if isinstance(source, (list, tuple)):
-        if not source:
-            raise SeqilError("an empty list of data files was given")
-        paths = [Path(os.path.expanduser(os.fspath(p))) for p in source]
-        for path in paths:
-            if not path.exists():
-                raise SeqilError(f"{path}: no such file or directory")
-        return paths
-    text = os.fspath(source)
-    path = Path(os.path.expanduser(text))
-    if path.exists():
-        return [path]
-    if isinstance(source, os.PathLike) or looks_like_path(text):
-        raise SeqilError(f"{path}: no such file or directory")
-    return None
 
 
 def find_split_file(directory: Path, split: str, suffixes: Sequence[str]) -> Path | None:

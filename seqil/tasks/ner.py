@@ -205,6 +205,8 @@ class NERTask(Task):
 
     name = "ner"
     oracle_name = "hamming"
+    # Per-sentence TP − ½(FP + FN): moves with corpus span F1 (sentence F1 pays all-O).
+    default_reward = "span_margin"
     metric_names = ("span_f1", "token_accuracy", "exact_match")
     Options = NEROptions
     split_suffixes = (".conll", ".txt", ".tsv", ".iob", ".iob2", ".bio", ".bioes", ".conllu", "")

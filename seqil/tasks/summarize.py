@@ -153,6 +153,7 @@ class SummarizeTask(Task):
 
     name = "summarize"
     oracle_name = "rouge_l"
+    default_reward = "rougeL"
     metric_names = ("rouge1", "rouge2", "rougeL", "rougeLsum")
     Options = SummarizeOptions
     split_suffixes = (".jsonl", ".json", ".csv", ".tsv")

@@ -2,7 +2,7 @@
 
 They exist so that the embedded default corpora (built from CPython's documentation text) and
 the ``tokenize=True`` option of the descrambling task do not need NLTK data, which is not
-installed on these machines (DESIGN.md §7). They are deliberately simple and deterministic:
+installed on these machines (docs/design.md §10). They are deliberately simple and deterministic:
 the same text gives the same tokens on every machine and Python version.
 """
 

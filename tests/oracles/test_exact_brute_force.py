@@ -1,4 +1,4 @@
-"""Every exact oracle equals brute force over all completions (DESIGN.md §2).
+"""Every exact oracle equals brute force over all completions (docs/design.md §3.10).
 
 Brute force: Q*(s, a) = min over completions c of loss(prefix · a · c), over the vocabulary
 set(reference) ∪ {OUTSIDE}, completions of length ≤ m = |reference|. Why this is exact:

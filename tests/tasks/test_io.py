@@ -7,10 +7,9 @@ from pathlib import Path
 import pytest
 
 from seqil.errors import DataFormatError, SeqilError
+from seqil.paths import as_local_paths, looks_like_path
 from seqil.tasks.io import (
-    as_local_paths,
     carve_splits,
-    looks_like_path,
     read_conll,
     read_csv_records,
     read_json_records,
