@@ -1,4 +1,4 @@
-"""Expert oracles: ``get_oracle(name, eos_id, **options)`` and ``list_oracles()`` (docs/design.md §3).
+"""Expert oracles (docs/design.md §3): ``get_oracle(name, eos_id, **options)``, ``list_oracles()``.
 
 Every oracle works on lists / tensors of token ids and offers the per-example API
 (``loss``, ``cost_to_go``, ``optimal_actions``, ``other_is_optimal``, ``state_costs``,

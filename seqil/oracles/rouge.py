@@ -24,9 +24,9 @@ second branch with y*_>j dominates every k ≥ j, so
     Q*(s, EOS) = 1 − F(m).
 
 So the optimal set is {y*_{k+1} : k ∈ argmax F, k < m} ∪ {EOS if F(m) is maximal}: the
-rule of docs/design.md §3.7, with every tie included. F_other < max_k F(k) whenever m > 0, so a token
-outside the reference is optimal only for an empty reference and a non-empty prefix (all
-completions then score 0).
+rule of docs/design.md §3.7, with every tie included. F_other < max_k F(k) whenever m > 0,
+so a token outside the reference is optimal only for an empty reference and a non-empty
+prefix (all completions then score 0).
 
 ROUGE-1 (clipped unigram overlap O = Σ_v min(count_ŷ(v), count_y*(v))):
 
@@ -34,12 +34,14 @@ ROUGE-1 (clipped unigram overlap O = Σ_v min(count_ŷ(v), count_y*(v))):
   reference unigrams still unmatched, emitting all of them is best (each raises the ratio), so
   V* = (1 + β²) m / (p + U + β² m). A still-unmatched reference token keeps V*; any other
   token ("wasted") gives (1 + β²) m / (p + 1 + U + β² m) < V*; EOS gives
-  (1 + β²) O_p / (p + β² m), which equals V* iff U = 0. This is the rule of docs/design.md §3.8, exactly.
+  (1 + β²) O_p / (p + β² m), which equals V* iff U = 0. This is the rule of
+  docs/design.md §3.8, exactly.
 - variant "recall": R = O / m ignores length, so after ANY token the remaining unigrams can
   still be emitted: Q*(s, a) = 0 for every a ≠ EOS (m > 0), and EOS is optimal iff U = 0.
   Brute force confirms that every token (reference or not) is optimal here, not only the
-  still-unmatched unigrams of the "f" rule (docs/design.md §3.8), so the recall variant gives learners no signal beyond
-  "do not stop early"; ``other_is_optimal`` is True in every state with m > 0.
+  still-unmatched unigrams of the "f" rule (docs/design.md §3.8), so the recall variant
+  gives learners no signal beyond "do not stop early"; ``other_is_optimal`` is True in every
+  state with m > 0.
 """
 
 from __future__ import annotations
