@@ -16,6 +16,8 @@ The last two rewrite batches or the loss, which a callback cannot do alone: mix
     DAggerCallback(task, tokenizer, dataset, every_epochs=1).attach(trainer)
     ExposureBiasCallback(task, tokenizer, task.load(split="validation")).attach(trainer)
     trainer.train()
+
+See docs/design.md §4.10, §5.5.
 """
 
 from __future__ import annotations

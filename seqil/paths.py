@@ -3,6 +3,8 @@
 A string names a local path when it exists, or when it looks like one (see
 :func:`looks_like_path`) — then a typo gives "no such file" instead of a confusing hub error;
 anything else is a Hugging Face hub name.
+
+See docs/design.md §6.2.
 """
 
 from __future__ import annotations

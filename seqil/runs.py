@@ -6,6 +6,8 @@ the top level, so ``AutoTokenizer.from_pretrained(run)`` works), the final confi
 ``metrics.json`` — written last: its presence marks a finished run. Every file goes through a
 temporary name and a rename. Used by every learner, the fine-tuning recipe and the
 evaluation's report writer.
+
+See docs/design.md §7.1.
 """
 
 from __future__ import annotations

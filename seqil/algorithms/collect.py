@@ -4,6 +4,8 @@ Shared by DAgger (hard labels) and AggreVaTe (hard labels plus the cost table be
 soft targets). Per batch: one KV-cached roll-in, one batched ``oracle.label`` over all its
 positions; the result is one training example per trajectory with decoder inputs = the
 roll-in shifted right and labels = the oracle's action at each state.
+
+See docs/design.md §4.1.
 """
 
 from __future__ import annotations

@@ -1,4 +1,7 @@
-"""The training collator: pads encoded trajectories (and their cost tables) into a batch."""
+"""The training collator: pads encoded trajectories (and their cost tables) into a batch.
+
+See docs/design.md §4.1.
+"""
 
 from __future__ import annotations
 

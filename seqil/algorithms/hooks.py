@@ -5,6 +5,8 @@ user's ``SeqilSeq2SeqTrainer`` — mixes in :class:`SeqilTrainerMixin`; schedule
 rewrites batches through an input hook, the RL objectives replace the loss through the loss
 hook, and both add their statistics to the logged dict through log providers. The learners
 (``seqil train``) and the callbacks (``seqil.callbacks``) install the same hooks.
+
+See docs/design.md §4.1, §4.10.
 """
 
 from __future__ import annotations

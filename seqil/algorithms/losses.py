@@ -5,6 +5,8 @@ actions the task allows there, built from the oracle's compact cost table (one c
 distinct reference token, one for EOS, one shared by every other token) with τ in units of
 the state's smallest cost gap. ``cost_sensitive_loss`` computes its cross-entropy without
 materialising the [B, T, V] target.
+
+See docs/design.md §4.2.
 """
 
 from __future__ import annotations

@@ -16,6 +16,8 @@ after its model and optimizer state are both in place.
 
 ``round_seed`` derives every per-round random stream (the Trainer's data order and dropout,
 the roll-in's sampling, the choice of roll-in inputs) from (run seed, round, purpose).
+
+See docs/design.md §4.4.
 """
 
 from __future__ import annotations

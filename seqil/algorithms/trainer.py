@@ -6,6 +6,8 @@ position, cross-entropy summed over tokens) or, when the batch carries a cost ta
 cost-sensitive soft targets of ``seqil.algorithms.losses``. ``finish_run`` decodes the dev
 split greedily through the MDP layer, scores it (task metrics, oracle loss, TF / FR error)
 and writes the run folder with ``seqil.runs.save_run``.
+
+See docs/design.md §4.1, §4.2.
 """
 
 from __future__ import annotations

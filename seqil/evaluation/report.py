@@ -16,6 +16,8 @@
 - ``recovery``: ``{rate, states}``;
 - ``regret``: ``{mean, mean_given_error, examples_with_error}``;
 - ``degeneration``: repetition rates, ``length_ratio``, ``out_of_bag_rate`` (descrambling).
+
+See docs/design.md §5.4.
 """
 
 from __future__ import annotations

@@ -10,6 +10,8 @@ Two forms of "the allowed actions of every state of a batch":
 - ``state_masks`` / ``StateActions.mask``: [B, T, V] bool, for any task;
 - ``StateActions`` with candidates: [B, W] ids and [B, T, W] bool, for tasks with a small
   fixed set per source (NER's tags, a descrambling bag): no V-sized tensor at all.
+
+See docs/design.md §2.2.
 """
 
 from __future__ import annotations

@@ -2,6 +2,8 @@
 
 Shared by the learners (roll-ins, collection) and the evaluation:
 batches of similar target length decode only as many steps as their longest row needs.
+
+See docs/design.md §4.1.
 """
 
 from __future__ import annotations

@@ -9,6 +9,8 @@ policy does on its own prefixes — a setting without a gap has no exposure bias
 
 :func:`judge_states` is the per-batch judgement the exposure evaluation reports state by
 state; :func:`token_errors` sums it over a split for the learners' final dev metrics.
+
+See docs/design.md §5.1.
 """
 
 from __future__ import annotations

@@ -14,6 +14,8 @@ k < m in the argmin, else m_t + 1 (D'_k ≤ D_k + 1 always). Hence, exactly:
     Q*(s, EOS) = D_m.
 
 EOS is optimal iff D_m = m_t; a token outside the reference never is.
+
+See docs/design.md §3.6.
 """
 
 from __future__ import annotations
