@@ -59,11 +59,15 @@ class Prepared:
         )
 
 
-def prepare(config: Any, *, model_dir: str | None = None) -> Prepared:
+def prepare(
+    config: Any, *, model_dir: str | None = None, trust_remote_code: bool = False
+) -> Prepared:
     """Build task, tokenizer, policy and encoded splits from ``config``.
 
     ``model_dir`` (a run folder or a saved model) takes precedence over ``config.model``:
-    a resumed run reloads its own weights and tokenizer.
+    a resumed run reloads its own weights and tokenizer. ``trust_remote_code`` is passed to
+    the hub loaders (it runs Python code shipped with a hub model, so it stays off unless a
+    caller such as the fine-tuning recipe's ``--trust-remote-code`` asks for it).
     """
     from transformers import set_seed
 
@@ -82,8 +86,11 @@ def prepare(config: Any, *, model_dir: str | None = None) -> Prepared:
     source = model_dir or config.model
     if source is not None:
         tokenizer_path = Path(source) / TOKENIZER_DIR
-        tokenizer = load_tokenizer(str(tokenizer_path if tokenizer_path.is_dir() else source))
-        model = load_model(source)
+        tokenizer = load_tokenizer(
+            str(tokenizer_path if tokenizer_path.is_dir() else source),
+            trust_remote_code=trust_remote_code,
+        )
+        model = load_model(source, trust_remote_code=trust_remote_code)
         _ensure_task_tokens(task, tokenizer, model)
     else:
         tokenizer = task.build_tokenizer(
