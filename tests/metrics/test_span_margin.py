@@ -119,7 +119,8 @@ def test_ner_rl_configs_use_span_margin(name: str) -> None:
     assert config["reward"] == "span_margin"
 
 
-def test_finetune_default_reward_for_ner() -> None:
-    from seqil.finetune import DEFAULT_REWARD
+def test_ner_default_reward_is_span_margin() -> None:
+    """The task's own default (the fine-tuning recipe and callbacks read it)."""
+    from seqil.tasks import get_task
 
-    assert DEFAULT_REWARD["ner"] == "span_margin"
+    assert get_task("ner").default_reward == "span_margin"
