@@ -376,7 +376,8 @@ class RLLossCallback(TrainerCallback):
     Args:
         task, tokenizer: the task and the model's tokenizer.
         options: any field of ``seqil.algorithms.rl.RLConfig`` (``reward``, ``baseline``,
-            ``rl_weight``, ``ml_weight``, ``kl_coef``, ``shaping`` …); ``gamma`` sets
+            ``rl_weight``, ``ml_weight``, ``kl_coef``, ``shaping`` …; ``reward`` defaults to the
+            task's ``default_reward``); ``gamma`` sets
             rl_weight = γ and ml_weight = 1 − γ.
     """
 
@@ -389,6 +390,7 @@ class RLLossCallback(TrainerCallback):
             options.setdefault("rl_weight", gamma)
             options.setdefault("ml_weight", 1.0 - gamma)
         options.setdefault("baseline", "greedy")
+        options.setdefault("reward", task.default_reward)
         self.task, self.tokenizer = task, tokenizer
         self._given = set(options)
         self.options = rl_options(**options)  # validated now: bad options fail early

@@ -57,13 +57,14 @@ class RLConfig(ImitationConfig):
     """Options shared by the RL learners (each learner module sets its own defaults)."""
 
     algo: str = field(default="reinforce", metadata={"help": "the learner"})
-    reward: str = field(
-        default="neg_oracle_loss",
+    reward: str | None = field(
+        default=None,
         metadata={
             "help": "reward(s): a built-in name (rouge1, rouge2, rougeL, gleu, bleu, chrf, "
             "span_f1, span_margin (NER: TP − ½(FP + FN) per sentence, aligned with corpus "
             "F1), neg_oracle_loss, …) or module:function (TRL signature), several as "
-            "'rougeL:0.7,gleu:0.3'"
+            "'rougeL:0.7,gleu:0.3'; unset: the task's default_reward (ner: span_margin, "
+            "summarize: rougeL, descramble: neg_oracle_loss)"
         },
     )
     shaping: str = field(
@@ -102,6 +103,10 @@ class RLConfig(ImitationConfig):
     mixer_delta_every: int = field(default=100, metadata={"help": "MIXER: steps per Δ stage"})
 
     def __post_init__(self) -> None:
+        if self.reward is None:
+            from seqil.tasks import get_task_class
+
+            self.reward = get_task_class(self.task).default_reward
         check_rl_options(self)
         super().__post_init__()
 

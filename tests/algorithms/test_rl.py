@@ -484,3 +484,15 @@ def test_the_readme_reward_example_is_a_valid_reward() -> None:
     )
     assert raw["brevity"] == [pytest.approx(1 / 3), None]
     assert total == [pytest.approx(1 / 3 + 1.0), pytest.approx(0.0)]
+
+
+@pytest.mark.parametrize(
+    ("task", "reward"),
+    [("ner", "span_margin"), ("summarize", "rougeL"), ("descramble", "neg_oracle_loss")],
+)
+def test_reward_defaults_to_the_tasks_own(task: str, reward: str, tmp_path) -> None:
+    from seqil.algorithms.scst import SCSTConfig
+
+    args = ["--task", task, "--output-dir", str(tmp_path)]
+    assert parse_config(SCSTConfig, args, algo="scst").reward == reward
+    assert parse_config(SCSTConfig, [*args, "--reward", "bleu"], algo="scst").reward == "bleu"
