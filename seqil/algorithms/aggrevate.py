@@ -133,7 +133,7 @@ def collect_lols(
         references, ref_lengths = references_tensor(
             rows["labels"], prepared.eos_id, prepared.pad_id
         )
-        expert = OracleExpert(prepared.oracle, references, ref_lengths, eos)
+        expert = OracleExpert(prepared.oracle, references.to(device), ref_lengths.to(device), eos)
         rollin = roll_in(
             model, input_ids, attention, max_length=max_length, eos_id=eos, pad_id=pad,
             action_mask=mask, expert=expert, beta=beta, mixing=config.mixing,

@@ -72,7 +72,10 @@ def collect(
         references, ref_lengths = references_tensor(
             rows["labels"], prepared.eos_id, prepared.pad_id
         )
-        expert = OracleExpert(prepared.oracle, references, ref_lengths, prepared.eos_id)
+        # The expert's cursor lives where the roll-in runs; the host copies label below.
+        expert = OracleExpert(
+            prepared.oracle, references.to(device), ref_lengths.to(device), prepared.eos_id
+        )
         rollin = roll_in(
             model,
             input_ids.to(device),

@@ -140,7 +140,7 @@ class _ContinueMask:
 
     def __call__(self, source: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
         allowed = self.actions(source, prefix)
-        ids = torch.arange(allowed.shape[1])[None, :].expand_as(allowed)
+        ids = torch.arange(allowed.shape[1], device=allowed.device)[None, :].expand_as(allowed)
         return self._fix(allowed, ids, prefix.shape[1])
 
     def candidates(self, source: torch.Tensor) -> torch.Tensor | None:
@@ -155,7 +155,7 @@ class _ContinueMask:
     def allows(self, source: torch.Tensor, prefix: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
         """[B, W] bool: the task's own mask (no length rule) at ``prefix`` for ``ids``."""
         if hasattr(self.actions, "candidate_mask"):
-            return self.actions.candidate_mask(source, prefix, ids.cpu()).to(ids.device)
+            return self.actions.candidate_mask(source, prefix, ids).to(ids.device)
         allowed = self.actions(source, prefix)
         return allowed.to(ids.device).gather(1, ids)
 
@@ -176,7 +176,7 @@ class _GoldExpert:
         eos_id: int,
     ) -> None:
         self.mask, self.source = mask, source
-        self.fallback = OracleExpert(oracle, references.cpu(), content.cpu(), eos_id)
+        self.fallback = OracleExpert(oracle, references, content, eos_id)
 
     def next_actions(self, prefix: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
         t = prefix.shape[1]
@@ -188,9 +188,8 @@ class _GoldExpert:
         k = min(t, references.shape[1])
         on_reference = (prefix[:, :k] == references[:, :k]).all(1)
         ok = ok | on_reference | (gold == self.mask.eos_id)
-        if bool(ok.all()):
-            return gold
-        expert = self.fallback.next_actions(prefix.cpu(), lengths.cpu()).to(prefix.device)
+        # Asked at every step (no ``ok.all()`` shortcut, which would read the device).
+        expert = self.fallback.next_actions(prefix, lengths).to(prefix.device)
         return torch.where(ok, gold, expert)
 
 

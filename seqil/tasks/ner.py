@@ -416,6 +416,10 @@ class NERTask(Task):
             ids.append(int(encoded))
         return ids
 
+    def _tags_key(self, what: str) -> str:
+        """A ``_cached_row`` key that changes when the label set does."""
+        return what + ":" + "\x00".join(self._labels)
+
     def _step_mask(
         self,
         input_ids: torch.Tensor,
@@ -424,9 +428,8 @@ class NERTask(Task):
         tokenizer: Any,
         vocab: int,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        key = "ner-tags:" + "\x00".join(self._labels)
         tags = self._cached_row(
-            key,
+            self._tags_key("ner-tags"),
             tokenizer,
             vocab,
             input_ids.device,
@@ -446,8 +449,13 @@ class NERTask(Task):
 
         tokenizer = self._tok(tokenizer)
         input_ids = torch.as_tensor(input_ids)
-        row = torch.tensor(
-            [*self.tag_ids(tokenizer), int(tokenizer.eos_token_id)], device=input_ids.device
+        eos = int(tokenizer.eos_token_id)
+        row = self._cached_row(
+            self._tags_key("ner-candidates"),
+            tokenizer,
+            0,
+            input_ids.device,
+            lambda: torch.tensor([*self.tag_ids(tokenizer), eos], dtype=torch.long),
         )
         return row.expand(input_ids.shape[0], -1)
 
@@ -461,7 +469,15 @@ class NERTask(Task):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         import torch
 
-        tags = torch.as_tensor(self.tag_ids(tokenizer), device=candidates.device)
+        # Built once per tokenizer and device: a roll-in asks at every step, and a fresh
+        # tensor of Python ids would be a host-to-device copy each time.
+        tags = self._cached_row(
+            self._tags_key("ner-tag-ids"),
+            tokenizer,
+            0,
+            candidates.device,
+            lambda: torch.tensor(self.tag_ids(tokenizer), dtype=torch.long),
+        )
         pad, eos = tokenizer.pad_token_id, tokenizer.eos_token_id
         words = ((input_ids != pad) & (input_ids != eos)).sum(dim=1)
         complete = length >= words

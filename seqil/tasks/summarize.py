@@ -312,14 +312,18 @@ def block_repeated_ngrams_(
         prefix: ``[B, t]`` the tokens so far; pad ids anywhere in a row are ignored (the row
             is read as its non-pad tokens in order), as :meth:`Task.action_mask` ignores them.
         n: the n-gram size (≥ 1; n = 1 blocks every token already output).
-        pad_id: the pad id. Prefix ids outside ``[0, V)`` are never written.
+        pad_id: the pad id; its column is written False as well (pad is never an
+            action). Prefix ids outside ``[0, V)`` are never written.
 
     For the real tokens c_1..c_L of a row, token a is blocked when (c_{L-n+2}, …, c_L, a)
     equals some (c_j, …, c_{j+n-1}) with 1 ≤ j ≤ L − n + 1. O(B · t · n) per call and a
     fixed number of tensor ops, no Python loop over rows: the real tokens are moved to the
     right end of each row (a stable sort on "is real"), every window of n tokens is compared
     with the last n − 1 (``unfold``), and the tokens following the matching windows are
-    written False (a sparse write, not a second [B, V] mask).
+    written False (a sparse write, not a second [B, V] mask). The write has a fixed shape —
+    windows that match nothing write the pad column, which is never an action — so nothing
+    is read back to the host (the mask is built at every step of a roll-in on the policy's
+    device).
     """
     import torch
 
@@ -337,11 +341,9 @@ def block_repeated_ngrams_(
     if n > 1:
         suffix = tokens[:, width - n + 1 :]  # [B, n-1] the last n - 1 tokens
         hit &= (windows[..., :-1] == suffix[:, None, :]).all(dim=-1)
-    rows, columns = hit.nonzero(as_tuple=True)
-    following = windows[rows, columns, n - 1]
-    inside = (following >= 0) & (following < allowed.shape[1])
-    allowed[rows[inside], following[inside]] = False
-    return allowed
+    following = windows[..., n - 1]  # [B, W] the token after each window
+    hit &= (following >= 0) & (following < allowed.shape[1])
+    return allowed.scatter_(1, torch.where(hit, following, pad_id), False)
 
 
 def _maybe_json_list(cell: str) -> Any:

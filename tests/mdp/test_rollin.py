@@ -129,29 +129,57 @@ def test_mask_and_forced_prefix(model, batch) -> None:
     assert torch.isin(rest[rest != PAD], allowed_ids).all()
 
 
-def test_candidate_head_equals_full_projection(model, batch) -> None:
-    """With few allowed actions the roll-in scores only those; the choice must not change."""
-    source, mask, _, _ = batch
-    g = torch.Generator().manual_seed(5)
-    bag = torch.randint(3, V, (source.shape[0], 4), generator=g)
+class _Bag:
+    """A mask with a fixed candidate set per source (the ``CandidateActions`` form): each
+    row's bag of 4 ids and EOS, EOS allowed from the third action on."""
 
-    def bag_mask(src: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+    def __init__(self, bag: torch.Tensor) -> None:
+        self.bag = bag
+
+    def __call__(self, src: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
         allowed = torch.zeros(src.shape[0], V, dtype=torch.bool)
-        allowed.scatter_(1, bag, True)
+        allowed.scatter_(1, self.bag, True)
         allowed[:, EOS] = prefix.shape[1] >= 2
         return allowed
 
-    fast = roll_in(model, source, mask, max_length=5, eos_id=EOS, pad_id=PAD, action_mask=bag_mask)
+    def candidates(self, src: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.bag, torch.full_like(self.bag[:, :1], EOS)], dim=1)
+
+    def candidate_mask(
+        self, src: torch.Tensor, prefix: torch.Tensor, candidates: torch.Tensor
+    ) -> torch.Tensor:
+        return self(src, prefix).gather(1, candidates)
+
+
+def test_candidate_head_equals_full_projection(model, batch) -> None:
+    """With a fixed candidate set the roll-in scores only those; the choice must not change
+    (against the same mask as a plain function, and with the head disabled)."""
+    from seqil.mdp.actions import CandidateActions
+
+    source, mask, _, _ = batch
+    g = torch.Generator().manual_seed(5)
+    bag = _Bag(torch.randint(3, V, (source.shape[0], 4), generator=g))
+    assert isinstance(bag, CandidateActions)
     head = model.lm_head
+    calls = []
+    handle = head.register_forward_hook(lambda *_: calls.append(1))  # the full projection
     try:
+        fast = roll_in(model, source, mask, max_length=5, eos_id=EOS, pad_id=PAD, action_mask=bag)
+        assert not calls  # the candidate head replaced the full projection
+        plain = roll_in(
+            model, source, mask, max_length=5, eos_id=EOS, pad_id=PAD,
+            action_mask=lambda src, prefix: bag(src, prefix),
+        )  # fmt: skip
+        assert calls  # a plain function is applied to the full projection
         model.final_logits_bias = torch.zeros(1, V)  # disables the candidate head
-        slow = roll_in(
-            model, source, mask, max_length=5, eos_id=EOS, pad_id=PAD, action_mask=bag_mask
-        )
+        slow = roll_in(model, source, mask, max_length=5, eos_id=EOS, pad_id=PAD, action_mask=bag)
     finally:
+        handle.remove()
         del model.final_logits_bias
     assert model.lm_head is head
-    assert torch.equal(fast.tokens, slow.tokens)
+    assert torch.equal(fast.tokens, slow.tokens) and torch.equal(fast.tokens, plain.tokens)
+    ids = torch.cat([bag.bag, torch.tensor([[EOS, PAD]]).expand(source.shape[0], -1)], dim=1)
+    assert (fast.tokens[:, :, None] == ids[:, None, :]).any(-1).all()  # each row in its bag
 
 
 def test_bad_arguments(model, batch) -> None:
