@@ -16,8 +16,12 @@ serves episodes of the token-level MDP (DESIGN.md §1):
   ``action_mask`` (int8 [V], the task's allowed actions) and ``index`` (the example); at the
   end also ``loss`` and ``prediction`` (the decoded output).
 
-These environments are for inspection and for RL libraries that want a gymnasium API; the
-learners use the batched ``TokenMDP`` directly.
+These environments are for inspection and for RL libraries that want a gymnasium API. Each
+holds a ``TokenMDP`` (``seqil.mdp.batched``) of batch one for its state, rewards, optimal
+actions and allowed actions (the task's constraint as ``TaskActions``), so it runs the same
+dynamics as the learners' batched roll-ins (``seqil.mdp.rollin.roll_in``), which step a
+reward-free ``TokenMDP`` themselves; the learners never step an environment, and label the
+states they visit with the oracle in one batched call afterwards (``seqil.algorithms.collect``).
 """
 
 from __future__ import annotations
@@ -87,6 +91,18 @@ class SeqilEnv(gym.Env):
         self._oracle = self.task.oracle(tokenizer)
         self._torch = torch
         self.shaping = shaping
+        from seqil.mdp.actions import TaskActions
+        from seqil.mdp.batched import TokenMDP
+
+        self._mdp = TokenMDP(
+            self._oracle,
+            eos_id=self.eos_id,
+            pad_id=self.pad_id,
+            max_length=self.max_target_length,
+            vocab_size=self.vocab_size,
+            action_mask=TaskActions(self.task, tokenizer, self.vocab_size),
+            shaping=shaping,
+        )
 
         high = self.vocab_size - 1
         self.observation_space = spaces.Dict(
@@ -100,8 +116,7 @@ class SeqilEnv(gym.Env):
         )
         self.action_space = spaces.Discrete(self.vocab_size)
         self._index = 0
-        self._prefix: list[int] = []
-        self._potential = 0.0
+        self._start_episode()
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(
@@ -116,8 +131,7 @@ class SeqilEnv(gym.Env):
             self._index = index
         else:
             self._index = int(self.np_random.integers(len(self._sources)))
-        self._prefix = []
-        self._potential = -self._loss()
+        self._start_episode()
         return self._observation(), self._info()
 
     def step(
@@ -126,22 +140,14 @@ class SeqilEnv(gym.Env):
         action = int(action)
         if not self.action_space.contains(action):
             raise SeqilError(f"action {action} is outside Discrete({self.vocab_size})")
-        terminated = action == self.eos_id
-        if not terminated:
-            self._prefix.append(action)
-        truncated = not terminated and len(self._prefix) >= self.max_target_length
-        done = terminated or truncated
-        potential = -self._loss()
-        if self.shaping:
-            reward = potential - self._potential
-        else:
-            reward = potential if done else 0.0
-        self._potential = potential
+        result = self._mdp.step(self._torch.tensor([action]))
+        terminated, truncated = bool(result.terminated[0]), bool(result.truncated[0])
+        assert result.reward is not None  # the episode has its reference
         info = self._info()
-        if done:
-            info["loss"] = -potential
-            info["prediction"] = self.tokenizer.decode(self._prefix, skip_special_tokens=True)
-        return self._observation(), float(reward), terminated, truncated, info
+        if terminated or truncated:
+            info["loss"] = float(self._mdp.losses()[0])
+            info["prediction"] = self.tokenizer.decode(self._output(), skip_special_tokens=True)
+        return self._observation(), float(result.reward[0]), terminated, truncated, info
 
     def render(self) -> str | None:
         if self.render_mode != "ansi":
@@ -150,7 +156,7 @@ class SeqilEnv(gym.Env):
         return (
             f"source:    {decode(self._sources[self._index], skip_special_tokens=True)}\n"
             f"reference: {decode(self._references[self._index], skip_special_tokens=True)}\n"
-            f"prefix:    {decode(self._prefix, skip_special_tokens=True)}\n"
+            f"prefix:    {decode(self._output(), skip_special_tokens=True)}\n"
         )
 
     # ------------------------------------------------------------------ helpers
@@ -165,28 +171,38 @@ class SeqilEnv(gym.Env):
             out = out[:-1]
         return out
 
-    def _loss(self) -> float:
-        return float(self._oracle.loss(self._prefix, self._references[self._index]))
+    def _start_episode(self) -> None:
+        """Reset the batch-of-one MDP to the current example."""
+        torch = self._torch
+        reference = self._references[self._index]
+        self._mdp.reset(
+            torch.tensor([self._sources[self._index]], dtype=torch.long),
+            torch.tensor([reference], dtype=torch.long).reshape(1, -1),
+            torch.tensor([len(reference)], dtype=torch.long),
+        )
+
+    def _output(self) -> list[int]:
+        """The actions so far without a final EOS: the output the episode stands for."""
+        state = self._mdp.state
+        return state.prefix[0, : int(state.content_lengths()[0])].tolist()
 
     def _observation(self) -> dict[str, np.ndarray]:
         source = np.full(self.max_source_length, self.pad_id, dtype=np.int64)
         src = self._sources[self._index]
         source[: len(src)] = src
+        output = self._output()
         prefix = np.full(self.max_target_length, self.pad_id, dtype=np.int64)
-        prefix[: len(self._prefix)] = self._prefix[: self.max_target_length]
+        prefix[: len(output)] = output
         # Fresh arrays every call: check_env rejects observations that alias internal state.
-        lengths = np.array([len(src), len(self._prefix)], dtype=np.int64)
+        lengths = np.array([len(src), len(output)], dtype=np.int64)
         return {"source": source, "prefix": prefix, "lengths": lengths}
 
     def _info(self) -> dict[str, Any]:
-        torch = self._torch
-        reference = self._references[self._index]
-        optimal = self._oracle.optimal_actions(self._prefix, reference)
-        source = torch.tensor([self._sources[self._index]], dtype=torch.long)
-        prefix = torch.tensor([self._prefix], dtype=torch.long).reshape(1, -1)
-        mask = self.task.action_mask(source, prefix, self.tokenizer)[0]
+        # Both at the current state (for a finished episode: its output, EOS stripped).
+        optimal = self._mdp.optimal_actions(other=False)[0].nonzero().flatten()
+        mask = self._mdp.allowed_actions()[0]
         return {
-            "optimal_actions": np.array(sorted(optimal), dtype=np.int64),
+            "optimal_actions": optimal.numpy().astype(np.int64),
             "action_mask": mask.numpy().astype(np.int8),
             "index": self._index,
         }

@@ -67,3 +67,48 @@ def test_sync_vector_env() -> None:
         obs, rewards, terminated, truncated, _ = vec.step(vec.action_space.sample())
         assert rewards.shape == (2,)
     vec.close()
+
+
+@pytest.mark.parametrize("shaping", [False, True])
+def test_random_episodes_agree_with_the_task_and_oracle(env: gymnasium.Env, shaping: bool) -> None:
+    """The environment's TokenMDP gives, at every step, what the task and the oracle say
+    per example: the allowed actions, the optimal next tokens, the reward (−loss at the end,
+    or shaped: Φ differences that sum to ℓ(∅) − ℓ(ŷ)) and the final loss."""
+    import torch
+
+    base = env.unwrapped
+    shaped = type(base)(
+        base.task.name, split="validation", tokenizer=base.tokenizer, shaping=shaping,
+        max_target_length=8,
+    )  # fmt: skip
+    oracle = base.task.oracle(base.tokenizer)
+    rng = np.random.default_rng(0)
+    for index in range(4):
+        obs, info = shaped.reset(options={"index": index})
+        source = torch.tensor([base._sources[index]])  # noqa: SLF001
+        reference, output, total, done = shaped.reference, [], 0.0, False
+        while not done:
+            expected_mask = base.task.action_mask(source, torch.tensor([output]).reshape(1, -1))
+            assert np.array_equal(info["action_mask"], expected_mask[0].numpy().astype(np.int8))
+            expected = sorted(oracle.optimal_actions(output, reference))
+            assert info["optimal_actions"].tolist() == expected
+            if rng.random() < 0.5:
+                action = int(info["optimal_actions"][0])
+            else:
+                action = int(rng.choice(np.flatnonzero(info["action_mask"])))
+            obs, reward, terminated, truncated, info = shaped.step(action)
+            done = terminated or truncated
+            if action != base.eos_id:
+                output.append(action)
+            assert obs["prefix"][: len(output)].tolist() == output
+            assert obs["lengths"][1] == len(output)
+            total += reward
+            if not shaping and not done:
+                assert reward == 0.0
+        loss = oracle.loss(output, reference)
+        assert info["loss"] == pytest.approx(loss, abs=1e-12)
+        if shaping:
+            assert total == pytest.approx(oracle.loss([], reference) - loss)
+        else:
+            assert reward == pytest.approx(-loss, abs=1e-12)
+        assert terminated == (action == base.eos_id) and truncated == (not terminated)
