@@ -398,10 +398,18 @@ class Task(abc.ABC):
         candidates: torch.Tensor,
         tokenizer: Any,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """:meth:`_step_mask` restricted to ``candidates`` [B, W]; override it to avoid V."""
-        vocab = max(len(tokenizer), int(candidates.max()) + 1 if candidates.numel() else 0)
-        allowed, may_end, must_end = self._step_mask(input_ids, prefix, length, tokenizer, vocab)
-        return allowed.gather(1, candidates), may_end, must_end
+        """:meth:`_step_mask` restricted to ``candidates`` [B, W]; override it to avoid V.
+
+        Ids past the tokenizer are never allowed (a spare column takes them), so the
+        width of the mask is known without reading the candidates back to the host.
+        """
+        vocab = len(tokenizer)
+        allowed, may_end, must_end = self._step_mask(
+            input_ids, prefix, length, tokenizer, vocab + 1
+        )
+        outside = candidates >= vocab
+        allowed = allowed.gather(1, candidates.masked_fill(outside, vocab)) & ~outside
+        return allowed, may_end, must_end
 
     @abc.abstractmethod
     def _step_mask(

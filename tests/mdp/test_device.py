@@ -235,6 +235,30 @@ def test_task_roll_ins_make_no_host_sync(monkeypatch, name, options, beta, sampl
     assert out.tokens.shape[1] >= 3
 
 
+def test_generic_candidate_mask_makes_no_host_sync(monkeypatch) -> None:
+    """A task without its own candidate rule (``Task._candidate_step_mask``, the dense rule
+    gathered at the candidates) is sync-free too: here open descrambling given each
+    source's tokens as candidates."""
+    task, tok, net, source, _, _ = _task_setup(
+        "descramble", max_target_length=12, bag_constrained=False
+    )
+
+    class SourceCandidates(TaskActions):
+        def candidates(self, src: torch.Tensor) -> torch.Tensor:
+            eos = torch.full_like(src[:, :1], tok.eos_token_id)
+            return torch.cat([src, eos], dim=1)
+
+    actions = SourceCandidates(task, tok, net.config.vocab_size)
+    with host_syncs(monkeypatch, net) as counter:
+        out = roll_in(
+            net, source, (source != tok.pad_token_id).long(), max_length=12,
+            eos_id=tok.eos_token_id, pad_id=tok.pad_token_id, action_mask=actions,
+        )  # fmt: skip
+    _assert_no_syncs(counter)
+    candidates = actions.candidates(source)
+    assert (out.tokens[:, :, None] == candidates[:, None, :]).any(-1).all()
+
+
 def test_pure_expert_roll_in_makes_no_host_sync(monkeypatch, model, batch) -> None:
     """β = 1 skips the decoder; the expert's queries mark the steps instead."""
     source, mask, refs, lengths = batch
