@@ -1,4 +1,8 @@
-"""The token-level MDP (batched, on torch tensors) and its gymnasium environments."""
+"""The token-level MDP (batched, on torch tensors) and its gymnasium environments.
+
+``TokenMDP`` (``batched.py``) is the one implementation of the dynamics: the roll-ins
+(``rollin.py``) step it without rewards, the environments (``env.py``) with them.
+"""
 
 from __future__ import annotations
 
