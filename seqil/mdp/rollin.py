@@ -162,20 +162,21 @@ class _EndWatch:
 
     After each step the flag ``done.all()`` is copied into a host buffer. On CUDA the copy
     is asynchronous (pinned memory, an event per step) and the loop reads the flag of the
-    step ``LAG`` steps back, which the device has long finished: the host never waits for
-    the step it has just queued, and the roll-in runs at most ``LAG`` steps past the end
-    (a fixed number, so the random draws stay reproducible); the surplus all-padding
-    columns are trimmed once at the end. On the CPU the copy is immediate and the loop
-    stops at the step where the last row ends, as a plain ``if done.all()`` would; other
-    devices copy synchronously.
+    step ``CUDA_LAG`` steps back, which the device has long finished: the host never waits
+    for the step it has just queued, and the roll-in runs exactly ``CUDA_LAG`` steps past
+    the end (a fixed number, so the random draws stay reproducible); the surplus
+    all-padding columns are trimmed once at the end. On the CPU the copy is immediate and
+    the loop stops at the step where the last row ends (``HOST_LAG`` = 0), as a plain
+    ``if done.all()`` would; other devices copy synchronously.
     """
 
-    LAG = 2
+    CUDA_LAG = 2
+    HOST_LAG = 0
 
     def __init__(self, device: torch.device, steps: int) -> None:
         self.cuda = device.type == "cuda"
         self.device = device
-        self.lag = self.LAG if self.cuda else 0
+        self.lag = self.CUDA_LAG if self.cuda else self.HOST_LAG
         self.flags = torch.zeros(steps, dtype=torch.bool, pin_memory=self.cuda)
         self.host = self.flags.numpy()  # reads host memory: no tensor op, no device sync
         self.events: list[Any] = []

@@ -263,3 +263,40 @@ def test_sample_categorical_matches_the_distribution() -> None:
     freq = torch.bincount(draws[:, 0], minlength=5).float() / 20000
     assert torch.allclose(freq, probs[0], atol=0.015)  # zero-probability ids never drawn
     assert (draws[:, 1] == 0).all()
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"beta": 0.5}, {"beta": 0.5, "mixing": "roll"}, {"beta": 1.0}, {"sample": True}],
+    ids=["greedy", "mixed", "mixed-roll", "expert", "sampled"],
+)
+def test_stopping_late_changes_nothing(monkeypatch, model, batch, options) -> None:
+    """On CUDA the loop learns that every row ended a few steps late (the flag is read
+    asynchronously); the surplus steps of finished rows are trimmed: same roll-in."""
+    from seqil.mdp import rollin
+
+    source, mask, refs, lengths = batch
+    stop = torch.tensor([3, 5, 2, 6, 4, 1])
+
+    def stopping(src: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        # Any token but padding before row b's stop, only EOS from there on.
+        allowed = torch.ones(src.shape[0], V, dtype=torch.bool)
+        allowed[:, PAD] = False
+        allowed[prefix.shape[1] >= stop] = False
+        allowed[:, EOS] = True
+        return allowed
+
+    def run():
+        expert = OracleExpert(get_oracle("hamming", eos_id=EOS), refs, lengths, EOS)
+        return roll_in(
+            model, source, mask, max_length=12, eos_id=EOS, pad_id=PAD, expert=expert,
+            action_mask=stopping, generator=torch.Generator().manual_seed(2), **options,
+        )  # fmt: skip
+
+    prompt = run()
+    assert int(prompt.lengths.max()) < 12  # every row ends before max_length
+    monkeypatch.setattr(rollin._EndWatch, "HOST_LAG", 3)  # noqa: SLF001
+    late = run()
+    for field in ("tokens", "lengths", "from_expert", "finished"):
+        assert torch.equal(getattr(prompt, field), getattr(late, field)), field
+    assert prompt.tokens.shape[1] == int(prompt.lengths.max())
