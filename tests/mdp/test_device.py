@@ -299,16 +299,15 @@ def test_dagger_round_and_evaluation_on_cuda(tmp_path: Path, task_name: str) -> 
     prepared.model.to("cuda")
     assert next(prepared.model.parameters()).is_cuda
     greedy_cuda = collect(prepared, prepared.train, beta=0.0, seed=0)
-    # The same policy decodes the same trajectories on either device.
-    assert greedy_cuda["decoder_input_ids"] == greedy_cpu["decoder_input_ids"]
-    assert greedy_cuda["labels"] == greedy_cpu["labels"]
+    # The same policy decodes the same trajectories (and labels) on either device.
+    assert greedy_cuda.to_dict() == greedy_cpu.to_dict()
     for with_costs in (False, True):
         round_ = collect(prepared, prepared.train, beta=0.5, seed=1, with_costs=with_costs)
         assert len(round_) == len(prepared.train)
-        for decoder_inputs, labels in zip(
-            round_["decoder_input_ids"], round_["labels"], strict=True
-        ):
+        rows = round_.to_dict()
+        for decoder_inputs, labels in zip(rows["decoder_input_ids"], rows["labels"], strict=True):
             assert len(decoder_inputs) == len(labels) >= 1
+        assert with_costs == ("cost_eos" in rows)
     result = evaluate_exposure(
         ModelPolicy(prepared.model, prepared.pad_id), prepared.task, prepared.tokenizer,
         prepared.eval, prepared.eval_raw, batch_size=8,
