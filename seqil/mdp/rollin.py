@@ -301,6 +301,9 @@ def roll_in(
     cache = EncoderDecoderCache(DynamicCache(), DynamicCache())
     cache_kw = _cache_kwarg(model)
     decoder_input = torch.full((batch, 1), start, dtype=torch.long, device=device)
+    # Without padding the cross-attention needs no mask; given one, transformers checks
+    # ``mask.all()`` at every decoder step (a host read inside the model), so ask once here.
+    cross_mask = None if bool(attention_mask.all()) else attention_mask
     # A fixed candidate set for the whole roll-in (the task's, when it has one) has the
     # decoder score only those ids and spares building a [B, V] mask at every step. Any
     # other mask is applied to the full projection: choosing a candidate width per step
@@ -328,7 +331,7 @@ def roll_in(
                 allowed = action_mask(input_ids, prefix).to(device)[:, :vocab]
             outputs = model(
                 encoder_outputs=encoder_outputs,
-                attention_mask=attention_mask,
+                attention_mask=cross_mask,
                 decoder_input_ids=decoder_input,
                 use_cache=True,
                 **{cache_kw: cache},
