@@ -1,4 +1,4 @@
-"""The token-level MDP of DESIGN.md §1, batched over examples on torch tensors.
+"""The token-level MDP of docs/design.md §2, batched over examples on torch tensors.
 
 State s_t = (x, ŷ_<t); action a_t ∈ V (optionally masked to the task's allowed set);
 deterministic transition (append a_t); terminal on EOS or at ``max_length``. The reward is
@@ -20,19 +20,16 @@ batched API, cached until the next step), masks from the task's vectorised ``act
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import torch
 
 from seqil.errors import SeqilError
+from seqil.mdp.actions import ActionMaskFn
 
 if TYPE_CHECKING:
     from seqil.oracles.base import Oracle, OracleLabels
-
-ActionMaskFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-"""(source_ids [B, S], prefix [B, t]) -> allowed actions [B, V] (bool)."""
 
 
 @dataclass(frozen=True)
@@ -293,9 +290,7 @@ class TokenMDP:
             content = state.content_lengths()
             potential = -labels.eos_cost
             after = torch.arange(potential.shape[1], device=device)[None, :] > content[:, None]
-            potential = torch.where(
-                after, -self._at_current(labels.eos_cost)[:, None], potential
-            )
+            potential = torch.where(after, -self._at_current(labels.eos_cost)[:, None], potential)
             return torch.where(live, potential[:, 1:] - potential[:, :-1], 0.0)
         rewards = torch.zeros(state.prefix.shape, dtype=torch.float64, device=device)
         if state.t == 0:

@@ -3,7 +3,7 @@
 ``gymnasium.make("seqil/Descramble-v0")`` (or ``seqil/NER-v0``, ``seqil/Summarize-v0``)
 builds the task, loads its data (the embedded default unless ``data=`` names a path or a hub
 data set), trains a word-level tokenizer on the training split unless one is given, and
-serves episodes of the token-level MDP (DESIGN.md §1):
+serves episodes of the token-level MDP (docs/design.md §2):
 
 - observation: ``Dict(source, prefix, lengths)`` of int64 arrays — the source ids padded to
   ``max_source_length``, the actions so far padded to ``max_target_length``, and

@@ -1,4 +1,4 @@
-"""Batched, KV-cached roll-ins: π_i = β π* + (1 − β) π̂.
+"""Batched, KV-cached roll-ins: π_i = β π* + (1 − β) π̂ (docs/design.md §4.1, §4.4).
 
 One encoder pass, then one cached decoder step per token for the whole batch. The learner's
 action is the (masked) greedy or sampled token; the expert's comes from an ``Expert``; with

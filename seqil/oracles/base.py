@@ -1,4 +1,4 @@
-"""The oracle interface shared by every expert (DESIGN.md §2).
+"""The oracle interface shared by every expert (docs/design.md §3.1, §3.2, §3.3).
 
 An oracle answers, for an arbitrary prefix ŷ_<t (the state s_t, possibly a wrong one) and a
 reference y* = (y*_1 … y*_m):

@@ -1,4 +1,4 @@
-"""Hamming-loss oracle for tagging (DESIGN.md §2).
+"""Hamming-loss oracle for tagging (docs/design.md §3.4).
 
 Loss of a hypothesis ŷ (length n) against y* (length m):
 

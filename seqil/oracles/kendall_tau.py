@@ -1,4 +1,4 @@
-"""Kendall-τ oracle over a bag of tokens (word descrambling, DESIGN.md §2).
+"""Kendall-τ oracle over a bag of tokens (word descrambling, docs/design.md §3.5).
 
 The output should be a permutation of the reference's multiset, but brute-force tests and
 learners' own roll-ins produce arbitrary sequences, so the loss is defined for any ŷ:

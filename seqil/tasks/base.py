@@ -1,6 +1,6 @@
 """The task interface: data, tokenizer, encoding, the allowed-action mask, oracle and metrics.
 
-A task turns one NLP problem into the token-level MDP of DESIGN.md §1. It knows
+A task turns one NLP problem into the token-level MDP of docs/design.md §2, §6.1. It knows
 
 - where its data come from (:meth:`Task.load`: the embedded default, local files, or a hub
   data set converted to the common layout: columns ``source``, ``target``, ``references``);
