@@ -154,6 +154,13 @@ def rl_options(**options: Any) -> SimpleNamespace:
     return namespace
 
 
+def interleave(step: int, rl_steps: int, bc_steps: int) -> str:
+    """``rl`` or ``bc`` for training step ``step``: cycles of ``rl_steps`` RL steps then
+    ``bc_steps`` behaviour-cloning (teacher-forcing) steps in the same optimizer — the
+    schedule of ``bc_rl`` and of every bc-X learner (``token_rl``)."""
+    return "rl" if step % (rl_steps + bc_steps) < rl_steps else "bc"
+
+
 # ---------------------------------------------------------------------- losses
 def policy_gradient_loss(
     log_probs: torch.Tensor, advantages: torch.Tensor, mask: torch.Tensor
@@ -314,9 +321,8 @@ class RLObjective:
 
     # ------------------------------------------------------------------ schedule
     def step_kind(self, step: int) -> str:
-        """``rl`` or ``bc`` for training step ``step`` (cycles of rl_steps then bc_steps)."""
-        cycle = self.rl.rl_steps + self.rl.bc_steps
-        return "rl" if step % cycle < self.rl.rl_steps else "bc"
+        """``rl`` or ``bc`` for training step ``step`` (see :func:`interleave`)."""
+        return interleave(step, self.rl.rl_steps, self.rl.bc_steps)
 
     def mixer_delta(self, step: int) -> int:
         """Δ at ``step`` (0 when MIXER is off): RL on the last Δ reference positions."""
