@@ -1,0 +1,6 @@
+# Constant reward r = 1 (the study's control): the token-level RL update alone, on named-entity tagging.
+task: ner
+num_train_epochs: 3
+learning_rate: 0.0005
+per_device_train_batch_size: 16
+samples_per_source: 4

@@ -1,0 +1,196 @@
+"""The shared token-level RL update of the reward-learning learners (cr, gail, airl, red, dril)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from seqil.algorithms import get_algorithm
+from seqil.algorithms.config import parse_config
+from seqil.algorithms.features import StateFeatures
+from seqil.algorithms.setup import prepare
+from seqil.algorithms.token_rl import (
+    PairBatch,
+    TokenRLObjective,
+    leave_one_out_baseline,
+    load_reward_model,
+    reward_to_go,
+    save_reward_model,
+)
+from seqil.errors import SeqilError
+
+
+def test_reward_to_go_by_hand() -> None:
+    rewards = torch.tensor([[1.0, 2.0, 3.0, 9.0], [4.0, 5.0, 9.0, 9.0]])
+    mask = torch.tensor([[True, True, True, False], [True, True, False, False]])
+    assert reward_to_go(rewards, mask, 1.0).tolist() == [[6, 5, 3, 0], [9, 5, 0, 0]]
+    # γ = 0.5: G_2 = 3, G_1 = 2 + 1.5, G_0 = 1 + 0.5 · 3.5
+    assert reward_to_go(rewards, mask, 0.5)[0].tolist() == [2.75, 3.5, 3.0, 0.0]
+
+
+def test_leave_one_out_baseline_by_hand() -> None:
+    # Two sources, k = 3 samples each (rows grouped by source).
+    returns = torch.tensor([[3.0, 1.0], [6.0, 2.0], [9.0, 0.0], [1.0, 1.0], [1.0, 1.0], [4.0, 7.0]])
+    baseline = leave_one_out_baseline(returns, 3)
+    assert baseline.tolist() == [
+        [7.5, 1.0], [6.0, 0.5], [4.5, 1.5], [2.5, 4.0], [2.5, 4.0], [1.0, 1.0],
+    ]  # fmt: skip
+    with pytest.raises(SeqilError, match="k >= 2"):
+        leave_one_out_baseline(returns, 1)
+    with pytest.raises(SeqilError, match="B·k rows"):
+        leave_one_out_baseline(returns, 4)
+
+
+def _prepared(task: str, tmp_path: Path, algo: str = "cr", extra: tuple[str, ...] = ()):
+    config_class, _ = get_algorithm(algo)
+    args = ["--task", task, "--output-dir", str(tmp_path / algo), "--max-train-examples", "32"]
+    args += ["--max-eval-examples", "8", "--seed", "0", "--dropout-rate", "0.3", *extra]
+    config = parse_config(config_class, args, algo=algo)
+    torch.manual_seed(0)
+    return config, prepare(config)
+
+
+def test_state_features_read_only_the_prefix(tmp_path: Path) -> None:
+    """φ(s_t) depends on the source and a_<t only: changing a_t onwards leaves it unchanged,
+    so a pair never sees the reference beyond itself."""
+    _, prepared = _prepared("descramble", tmp_path)
+    features = StateFeatures(prepared.model, prepared.pad_id)
+    rows = prepared.train[:2]
+    source = torch.tensor([rows["input_ids"][0][:6], rows["input_ids"][1][:6]])
+    attention = torch.ones_like(source)
+    actions = source.clone()
+    changed = actions.clone()
+    changed[:, 3:] = actions[:, 3:].flip(1)
+    a, b = features.states(source, attention, actions), features.states(source, attention, changed)
+    assert a.shape == (2, 7, features.state_dim)
+    assert torch.allclose(a[:, :4], b[:, :4]) and not torch.allclose(a[:, 5:], b[:, 5:])
+    pairs = features.pairs(a, actions)
+    assert pairs.shape == (2, 6, features.pair_dim)
+    emb = features.model.get_output_embeddings().weight
+    assert torch.equal(pairs[0, 2, features.state_dim :], emb[actions[0, 2]])
+    assert not any(p.requires_grad for p in features.model.parameters())
+
+
+class FixedReward:
+    """r(s, a) = a given table (rows of the policy batch): lets the loss be checked by hand."""
+
+    uses_policy_log_probs = False
+
+    def __init__(self) -> None:
+        self.seen: list[PairBatch] = []
+
+    def update(self, expert: PairBatch, policy: PairBatch) -> dict[str, float]:
+        self.seen.append(expert)
+        return {"updates": 1.0}
+
+    def rewards(self, policy: PairBatch) -> torch.Tensor:
+        steps = torch.arange(policy.actions.shape[1], dtype=torch.float)[None, :]
+        rows = torch.arange(policy.actions.shape[0], dtype=torch.float)[:, None]
+        return (rows + 1) * 0.1 * (steps + 1) * policy.mask
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        pass
+
+
+def test_loss_is_reinforce_with_leave_one_out_under_the_samplers_mode(tmp_path: Path) -> None:
+    from seqil.algorithms.data import Collator
+    from seqil.algorithms.rl import masked_log_probs
+    from seqil.mdp.actions import state_masks
+
+    config, prepared = _prepared("summarize", tmp_path, extra=("--samples-per-source", "3"))
+    model = prepared.model.train()  # dropout 0.3 on: the scoring pass must not use it
+    features = StateFeatures(model, prepared.pad_id)
+    reward = FixedReward()
+    objective = TokenRLObjective(prepared, config, reward, features)
+    batch = Collator(prepared.pad_id)(list(prepared.train.select(range(2))))
+    loss, _ = objective.loss(model, batch, None, 0)
+
+    # The expert pairs are the references: next tokens = labels, where labels exist.
+    expert = reward.seen[0]
+    assert torch.equal(expert.mask, batch["labels"] != -100)
+    assert torch.equal(expert.actions[expert.mask], batch["labels"][expert.mask])
+    # Recompute by hand from the same samples (the objective's generator is seeded).
+    objective.generator = None
+    from seqil.mdp.rollin import roll_in
+
+    sources = batch["input_ids"].repeat_interleave(3, 0)
+    attention = batch["attention_mask"].repeat_interleave(3, 0)
+    generator = torch.Generator().manual_seed(int(config.seed))
+    sample = roll_in(
+        model, sources, attention, max_length=prepared.task.max_target_length,
+        eos_id=prepared.eos_id, pad_id=prepared.pad_id, action_mask=prepared.action_mask(),
+        sample=True, generator=generator,
+    )  # fmt: skip
+    tokens = sample.tokens
+    live = torch.arange(tokens.shape[1])[None, :] < sample.lengths[:, None]
+    model.eval()
+    start = torch.full_like(tokens[:, :1], prepared.pad_id)
+    logits = model(
+        input_ids=sources, attention_mask=attention,
+        decoder_input_ids=torch.cat([start, tokens[:, :-1]], 1),
+    ).logits  # fmt: skip
+    model.train()
+    allowed = state_masks(
+        prepared.action_mask(), sources, tokens, tokens.shape[1], logits.shape[-1]
+    )
+    picked, _ = masked_log_probs(logits, tokens, allowed)
+    steps = torch.arange(tokens.shape[1], dtype=torch.float)[None, :]
+    rewards = (torch.arange(6, dtype=torch.float)[:, None] + 1) * 0.1 * (steps + 1) * live
+    returns = rewards.flip(1).cumsum(1).flip(1) * live
+    grouped = returns.reshape(2, 3, -1)
+    baseline = ((grouped.sum(1, keepdim=True) - grouped) / 2).reshape(6, -1)
+    expected = -(((returns - baseline) * live) * picked.where(live, 0.0)).sum() / live.sum()
+    assert torch.allclose(loss, expected, atol=1e-5)
+    stats = objective.pop_stats()
+    assert stats["reward_model/updates"] == 1.0 and "reward" in stats
+
+
+def test_cr_leaves_a_fixed_length_task_unchanged_and_bc_cr_learns(tmp_path: Path) -> None:
+    """NER's mask fixes every output's length, so r = 1 gives every sample the same return:
+    zero advantages, zero gradients — cr's RL steps cannot move the weights; bc-cr's BC
+    steps do. (A control that fails if the baseline or the mask were wrong.)"""
+    from seqil.algorithms.cr import train
+    from seqil.models import load_model
+
+    common = ("--max-steps", "3", "--per-device-train-batch-size", "8", "--learning-rate", "0.01")
+    config, prepared = _prepared("ner", tmp_path, "cr", common)
+    initial = {k: v.clone() for k, v in prepared.model.state_dict().items()}
+    metrics = train(config)
+    assert metrics["train_steps"] == 3
+    after = load_model(config.output_dir).state_dict()
+    assert all(torch.equal(initial[k], after[k]) for k in initial)
+    bc_config, _ = _prepared("ner", tmp_path, "bc-cr", common)
+    train(bc_config)
+    moved = load_model(bc_config.output_dir).state_dict()
+    assert any(not torch.equal(initial[k], moved[k]) for k in initial)
+    assert (Path(bc_config.output_dir) / "reward_model.safetensors").is_file()
+    # Where lengths vary (summaries), r = 1 does give gradients: the RL step itself moves.
+    sum_config, sum_prepared = _prepared("summarize", tmp_path / "sum", "cr", common)
+    start = {k: v.clone() for k, v in sum_prepared.model.state_dict().items()}
+    train(sum_config)
+    changed = load_model(sum_config.output_dir).state_dict()
+    assert any(not torch.equal(start[k], changed[k]) for k in start)
+
+
+def test_reward_model_round_trips_and_bad_options_are_clear(tmp_path: Path) -> None:
+    from seqil.algorithms.cr import ConstantReward
+
+    save_reward_model(ConstantReward(2.5), tmp_path)
+    loaded = ConstantReward(0.0)
+    assert load_reward_model(loaded, tmp_path) and loaded.value == 2.5
+    assert not load_reward_model(loaded, tmp_path / "missing")
+    config_class, _ = get_algorithm("cr")
+    for bad, message in [
+        (["--samples-per-source", "1"], "samples_per_source must be >= 2"),
+        (["--discount", "0"], "discount must be in"),
+    ]:
+        with pytest.raises(SeqilError, match=message):
+            parse_config(config_class, ["--output-dir", str(tmp_path), *bad], algo="cr")
+    with pytest.raises(SeqilError, match="bc-cr needs bc_steps >= 1"):
+        bc_class, _ = get_algorithm("bc-cr")
+        parse_config(bc_class, ["--output-dir", str(tmp_path), "--bc-steps", "0"], algo="bc-cr")
