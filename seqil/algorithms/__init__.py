@@ -27,6 +27,10 @@ ALGORITHMS: dict[str, tuple[str, str]] = {
     "bc_rl": ("seqil.algorithms.bc_rl", "BCRLConfig"),
     "cr": ("seqil.algorithms.cr", "CRConfig"),
     "bc-cr": ("seqil.algorithms.cr", "BCCRConfig"),
+    "gail": ("seqil.algorithms.gail", "GAILConfig"),
+    "bc-gail": ("seqil.algorithms.gail", "BCGAILConfig"),
+    "airl": ("seqil.algorithms.airl", "AIRLConfig"),
+    "bc-airl": ("seqil.algorithms.airl", "BCAIRLConfig"),
 }
 
 

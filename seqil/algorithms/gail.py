@@ -1,0 +1,277 @@
+"""Generative adversarial imitation learning (gail) and its BC-regularised form (bc-gail) on
+the token-level MDP (Ho & Ermon 2016, "Generative Adversarial Imitation Learning", Alg. 1;
+docs/design.md §4.11.1).
+
+A discriminator D(s, a) = σ(z(s, a)), z an MLP on the shared pair features φ(s, a)
+(``StateFeatures``, ``pair_mlp``), is a binary classifier between the policy's pairs
+(label 1) and the expert's (label 0) — the paper's eq. 17 convention, as the talk writes it:
+
+    max_D  E_π[log D(s, a)] + E_π*[log(1 − D(s, a))]
+
+i.e. the discriminator loss L_D = −mean_π logσ(z) − mean_π* logσ(−z), each expectation a
+mean over the pairs that exist (expert pairs: reference prefixes and their next tokens,
+EOS included; policy pairs: the k samples per source, EOS included). Log-sigmoids of the
+logit keep it finite at saturation. Adam (``reward_learning_rate``) takes
+``reward_updates`` steps per RL step, on that step's batch.
+
+The policy then maximises r(s, a) = −log D(s, a) = −logσ(z): in the paper log D is the
+policy's cost (its TRPO step minimises E_π[log D]), so its negation is the reward — high
+where the discriminator takes the pair for the expert's (D → 0). This reward is positive,
+so on a task whose output length the policy chooses (summarisation) every extra token adds
+reward: the survival bias of −log D that Kostrikov et al. (2019) discuss; on NER and
+bag-constrained descrambling the mask fixes the length and it plays no part.
+
+bc-gail is gail with ``bc_steps`` = 1: one teacher-forcing step after each RL step, in the
+same optimizer (``token_rl``, the schedule of ``bc_rl``).
+
+:class:`AdamReward` — networks plus their Adam optimizer, saved and restored as one flat
+dict of tensors — is shared with ``airl``.
+"""
+
+from __future__ import annotations
+
+from contextlib import AbstractContextManager
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from seqil.algorithms.features import StateFeatures
+from seqil.algorithms.setup import Prepared
+from seqil.algorithms.token_rl import (
+    PairBatch,
+    TokenRLConfig,
+    nan_guard,
+    pair_mlp,
+    train_token_rl,
+)
+from seqil.errors import SeqilError
+
+ADAM_PREFIX = "adam."
+
+
+@dataclass
+class GAILConfig(TokenRLConfig):
+    """GAIL: the shared token-level RL options; the discriminator uses ``reward_hidden``,
+    ``reward_learning_rate`` and ``reward_updates``."""
+
+    algo: str = field(default="gail", metadata={"help": "the learner"})
+
+
+def require_bc_steps(config: TokenRLConfig, plain: str) -> None:
+    """A bc-X config must interleave BC steps (bc_steps >= 1); ``plain`` is X."""
+    if config.bc_steps < 1:
+        raise SeqilError(
+            f"{config.algo} needs bc_steps >= 1 (use {plain} for the RL update alone), "
+            f"got {config.bc_steps}"
+        )
+
+
+@dataclass
+class BCGAILConfig(GAILConfig):
+    """BC-regularised GAIL: one BC step after every RL step."""
+
+    algo: str = field(default="bc-gail", metadata={"help": "the learner"})
+    bc_steps: int = field(default=1, metadata={"help": "BC steps per cycle (>= 1)"})
+
+    def __post_init__(self) -> None:
+        require_bc_steps(self, "gail")
+        super().__post_init__()
+
+
+# ---------------------------------------------------------------------- by-hand pieces
+def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of ``values`` over the positions where ``mask`` is True (0 when there is none)."""
+    total = torch.where(mask, values, torch.zeros_like(values)).sum()
+    return total / mask.sum().clamp(min=1)
+
+
+def gail_discriminator_loss(
+    policy_logits: torch.Tensor,
+    policy_mask: torch.Tensor,
+    expert_logits: torch.Tensor,
+    expert_mask: torch.Tensor,
+) -> torch.Tensor:
+    """L_D = −(mean_π log D + mean_π* log(1 − D)) with D = σ(logit): minimising it is eq. 17's
+    max over D (policy = 1, expert = 0). Each mean is over that set's existing pairs."""
+    return -(
+        masked_mean(F.logsigmoid(policy_logits), policy_mask)
+        + masked_mean(F.logsigmoid(-expert_logits), expert_mask)
+    )
+
+
+def gail_reward(logits: torch.Tensor) -> torch.Tensor:
+    """r = −log D = −logσ(logit) (= softplus(−logit)): positive, large where D → 0 (expert)."""
+    return -F.logsigmoid(logits)
+
+
+# ---------------------------------------------------------------------- networks + Adam
+class AdamReward:
+    """Learnt reward networks trained by their own Adam optimizer.
+
+    ``state_dict`` is one flat dict of tensors (safetensors holds nothing else): the networks'
+    parameters under their names (``<network>.<layer>.weight``), and — once Adam has taken a
+    step — its per-parameter moments and step counts under ``adam.<i>.<key>``. The networks
+    are required on load; the Adam entries are optional: a file without them (written before
+    the first update, or by hand) restores the networks and leaves Adam fresh, which only
+    changes the size of the next few steps. Adam's hyperparameters come from the config, not
+    the file.
+
+    The networks follow the pairs' device (the Trainer places the policy, and with it the
+    features, after this object is built); Adam's moments move with them.
+
+    Args:
+        networks: the named modules to train.
+        learning_rate: Adam's learning rate.
+        device: where to build them (the features' device).
+    """
+
+    what = "reward model"  # the subclass's name in error messages
+
+    def __init__(
+        self,
+        networks: dict[str, torch.nn.Module],
+        learning_rate: float,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        self.networks = torch.nn.ModuleDict(networks).to(device).float()
+        self.optimizer = torch.optim.Adam(self.networks.parameters(), lr=learning_rate)
+        self.device = torch.device(device)
+
+    # -- placement and precision
+    def place(self, device: torch.device) -> None:
+        """Move the networks (in place: Adam keeps the same parameters) and Adam's moments."""
+        device = torch.device(device)
+        if device == self.device:
+            return
+        self.networks.to(device)
+        for state in self.optimizer.state.values():
+            for key, value in state.items():
+                if key != "step" and isinstance(value, torch.Tensor):
+                    state[key] = value.to(device)
+        self.device = device
+
+    def full_precision(self, batch: PairBatch) -> AbstractContextManager[Any]:
+        """Autocast off on ``batch``'s device (the networks moved there first): they train in
+        float32 whatever the Trainer's mixed precision (no grad scaler guards this Adam)."""
+        self.place(batch.pairs.device)
+        return torch.autocast(device_type=self.device.type, enabled=False)
+
+    def step(self, loss: torch.Tensor) -> None:
+        """One Adam step on ``loss`` (only the networks' gradients are touched)."""
+        nan_guard(loss.detach(), f"the {self.what} loss")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+
+    # -- resume
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        out = {name: value.detach() for name, value in self.networks.state_dict().items()}
+        for index, state in self.optimizer.state_dict()["state"].items():
+            for key, value in state.items():
+                tensor = value if isinstance(value, torch.Tensor) else torch.tensor(value)
+                out[f"{ADAM_PREFIX}{index}.{key}"] = tensor.detach()
+        return out
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        networks = {k: v for k, v in state.items() if not k.startswith(ADAM_PREFIX)}
+        try:
+            self.networks.load_state_dict(networks, strict=True)
+        except RuntimeError as error:
+            lines = [line.strip() for line in str(error).splitlines()[1:] if line.strip()]
+            detail = "; ".join(lines)
+            detail = detail if len(detail) <= 300 else detail[:297] + "..."
+            raise SeqilError(
+                f"the saved reward model does not fit this {self.what} (another learner, or "
+                f"another reward_hidden?): {detail}"
+            ) from None
+        moments: dict[int, dict[str, torch.Tensor]] = {}
+        for key, value in state.items():
+            if key.startswith(ADAM_PREFIX):
+                index, name = key[len(ADAM_PREFIX) :].split(".", 1)
+                moments.setdefault(int(index), {})[name] = value
+        if moments:
+            groups = self.optimizer.state_dict()["param_groups"]
+            self.optimizer.load_state_dict({"state": moments, "param_groups": groups})
+
+
+class GAILDiscriminator(AdamReward):
+    """D(s, a) = σ(z(s, a)), z = ``pair_mlp`` on φ(s, a); reward −log D (module docstring).
+
+    Args:
+        pair_dim: the width of φ(s, a).
+        hidden: the MLP's hidden width.
+        learning_rate: Adam's.
+        device: the features' device.
+    """
+
+    uses_policy_log_probs = False
+    what = "GAIL discriminator"
+
+    def __init__(
+        self, pair_dim: int, hidden: int, learning_rate: float, device: torch.device | str = "cpu"
+    ) -> None:
+        super().__init__({"discriminator": pair_mlp(pair_dim, hidden)}, learning_rate, device)
+
+    def logits(self, batch: PairBatch) -> torch.Tensor:
+        """[B, T] z(s_t, a_t) (D = σ(z): the probability that the pair is the policy's)."""
+        self.place(batch.pairs.device)
+        return self.networks["discriminator"](batch.pairs.float()).squeeze(-1)
+
+    def update(self, expert: PairBatch, policy: PairBatch) -> dict[str, float]:
+        with self.full_precision(policy):
+            policy_logits, expert_logits = self.logits(policy), self.logits(expert)
+            loss = gail_discriminator_loss(policy_logits, policy.mask, expert_logits, expert.mask)
+            self.step(loss)
+        with torch.no_grad():
+            policy_logits, expert_logits = policy_logits.detach(), expert_logits.detach()
+            return {
+                "loss": float(loss.detach()),
+                # Accuracy of the classifier before this step: policy as 1, expert as 0.
+                "policy_accuracy": float(masked_mean((policy_logits > 0).float(), policy.mask)),
+                "expert_accuracy": float(masked_mean((expert_logits < 0).float(), expert.mask)),
+                "reward": float(masked_mean(gail_reward(policy_logits), policy.mask)),
+                "expert_reward": float(masked_mean(gail_reward(expert_logits), expert.mask)),
+            }
+
+    @torch.no_grad()
+    def rewards(self, policy: PairBatch) -> torch.Tensor:
+        with self.full_precision(policy):
+            reward = gail_reward(self.logits(policy))
+        return torch.where(policy.mask, reward, torch.zeros_like(reward))
+
+
+def features_device(features: StateFeatures) -> torch.device:
+    """Where the frozen feature model (and so every pair) lives now."""
+    return next(features.model.parameters()).device
+
+
+def make_reward_model(
+    prepared: Prepared, config: TokenRLConfig, features: StateFeatures
+) -> GAILDiscriminator:
+    return GAILDiscriminator(
+        features.pair_dim,
+        config.reward_hidden,
+        config.reward_learning_rate,
+        features_device(features),
+    )
+
+
+def train(config: GAILConfig) -> dict[str, Any]:
+    """Train GAIL (bc_steps = 1: bc-gail); return the dev metrics."""
+    return train_token_rl(config, make_reward_model)
+
+
+__all__ = [
+    "AdamReward",
+    "BCGAILConfig",
+    "GAILConfig",
+    "GAILDiscriminator",
+    "gail_discriminator_loss",
+    "gail_reward",
+    "make_reward_model",
+    "masked_mean",
+    "require_bc_steps",
+    "train",
+]
