@@ -47,6 +47,7 @@ class ConstantReward:
     """r(s, a) = ``value`` on every existing pair; nothing to learn."""
 
     uses_policy_log_probs = False
+    uses_features = False
 
     def __init__(self, value: float = 1.0) -> None:
         self.value = float(value)

@@ -254,6 +254,7 @@ class EnsembleDisagreement:
     """
 
     uses_policy_log_probs = False
+    uses_features = False
 
     def __init__(
         self,

@@ -140,6 +140,10 @@ class TokenRewardModel(Protocol):
     uses_policy_log_probs: bool
     """Whether ``PairBatch.log_probs`` must be filled (AIRL's D needs π(a | s))."""
 
+    uses_features: bool
+    """Whether the reward reads ``states`` / ``pairs`` (False: they are empty [.., 0]
+    tensors and the frozen feature model never runs — cr, DRIL)."""
+
     def update(self, expert: PairBatch, policy: PairBatch) -> dict[str, float]:
         """One training step on expert pairs against policy pairs; returns statistics."""
         ...
@@ -224,6 +228,7 @@ class TokenRLObjective:
         self.actions = prepared.action_mask()
         self.stats: dict[str, list[float]] = defaultdict(list)
         self.generator: torch.Generator | None = None
+        self.pending_generator_state: torch.Tensor | None = None  # set by a resume
 
     def pop_stats(self) -> dict[str, float]:
         out = {k: sum(v) / len(v) for k, v in self.stats.items() if v}
@@ -248,7 +253,13 @@ class TokenRLObjective:
     ) -> PairBatch:
         """The ``PairBatch`` of action sequences ``actions`` [B, T] (valid where ``mask``)."""
         actions = torch.where(mask, actions, torch.full_like(actions, self.prepared.pad_id))
-        states = self.features.states(input_ids, attention, actions)
+        if getattr(self.reward_model, "uses_features", True):
+            states = self.features.states(input_ids, attention, actions)
+            pairs = self.features.pairs(states, actions)
+        else:
+            batch, steps = actions.shape
+            states = actions.new_zeros((batch, steps + 1, 0), dtype=torch.float)
+            pairs = actions.new_zeros((batch, steps, 0), dtype=torch.float)
         if log_probs is None and self.reward_model.uses_policy_log_probs:
             with torch.no_grad(), sampler_mode(model):
                 log_probs, _ = self._log_probs(model, input_ids, attention, actions)
@@ -258,7 +269,7 @@ class TokenRLObjective:
             actions=actions,
             mask=mask,
             states=states,
-            pairs=self.features.pairs(states, actions),
+            pairs=pairs,
             log_probs=None if log_probs is None else log_probs.detach(),
         )
 
@@ -284,6 +295,9 @@ class TokenRLObjective:
         device = input_ids.device
         if self.generator is None or self.generator.device != torch.device(device):
             self.generator = torch.Generator(device=device).manual_seed(int(config.seed))
+            if self.pending_generator_state is not None:  # resumed: continue the stream
+                self.generator.set_state(self.pending_generator_state)
+                self.pending_generator_state = None
 
         # 1. k samples per source, as the test-time decoder draws them.
         sources = input_ids.repeat_interleave(k, dim=0)
@@ -330,31 +344,51 @@ class TokenRLObjective:
         return loss, outputs
 
 
-class RewardModelCheckpoint(TrainerCallback):
-    """Saves the reward model's tensors with every Trainer checkpoint (``checkpoint-N/``)
-    and at the end of training into the run folder, as safetensors."""
+SAMPLER_FILE = "sampler_state.safetensors"
 
-    def __init__(self, reward_model: TokenRewardModel) -> None:
-        self.reward_model = reward_model
+
+class RewardModelCheckpoint(TrainerCallback):
+    """Saves, with every Trainer checkpoint (``checkpoint-N/``), the reward model's tensors
+    and the state of the samples' random stream, as safetensors: a resumed run continues
+    with the same reward model and draws the samples the uninterrupted run would have."""
+
+    def __init__(self, objective: TokenRLObjective) -> None:
+        self.objective = objective
 
     def on_save(self, args, state, control, **kwargs):  # type: ignore[override]
         folder = Path(args.output_dir) / f"checkpoint-{state.global_step}"
         if folder.is_dir():
-            save_reward_model(self.reward_model, folder)
+            save_reward_model(self.objective.reward_model, folder)
+            generator = self.objective.generator
+            if generator is not None:
+                _save_tensors({"state": generator.get_state()}, folder / SAMPLER_FILE)
         return control
 
 
-def save_reward_model(reward_model: TokenRewardModel, folder: str | Path) -> Path:
-    """Write the reward model's tensors to ``folder/reward_model.safetensors`` atomically."""
+def _save_tensors(tensors: dict[str, torch.Tensor], path: Path) -> None:
     import os
 
     from safetensors.torch import save_file
 
-    path = Path(folder) / REWARD_MODEL_FILE
     tmp = path.with_name(path.name + ".tmp")
-    state = {k: v.detach().cpu().contiguous() for k, v in reward_model.state_dict().items()}
-    save_file(state, str(tmp))
+    save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp))
     os.replace(tmp, path)
+
+
+def load_checkpoint_state(objective: TokenRLObjective, folder: str | Path) -> None:
+    """Restore a checkpoint's reward model and sampler stream into ``objective``."""
+    from safetensors.torch import load_file
+
+    load_reward_model(objective.reward_model, folder)
+    path = Path(folder) / SAMPLER_FILE
+    if path.is_file():
+        objective.pending_generator_state = load_file(str(path))["state"]
+
+
+def save_reward_model(reward_model: TokenRewardModel, folder: str | Path) -> Path:
+    """Write the reward model's tensors to ``folder/reward_model.safetensors`` atomically."""
+    path = Path(folder) / REWARD_MODEL_FILE
+    _save_tensors(reward_model.state_dict(), path)
     return path
 
 
@@ -401,11 +435,11 @@ def train_token_rl(config: TokenRLConfig, make_reward_model: RewardModelFactory)
         dataset,
         loss_hook=rl_loss_hook(objective),
         log_providers=[objective.pop_stats],
-        callbacks=[RewardModelCheckpoint(reward_model)],
+        callbacks=[RewardModelCheckpoint(objective)],
     )
     checkpoint = last_checkpoint(config.output_dir) if config.resume else None
     if checkpoint is not None:
-        load_reward_model(reward_model, checkpoint)
+        load_checkpoint_state(objective, checkpoint)
     result = trainer.train(resume_from_checkpoint=checkpoint)
     rewards = [h["reward"] for h in trainer.state.log_history if "reward" in h]
     extra = {"final_reward": float(rewards[-1])} if rewards else {}
