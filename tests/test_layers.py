@@ -32,6 +32,7 @@ LAYERS = {
     "evaluation": 5,
     "callbacks": 6,
     "cli": 6,
+    "study": 6,
     "__init__": 4,  # the package itself: errors and the environments' registration
 }
 

@@ -115,6 +115,27 @@ def _build_parser() -> argparse.ArgumentParser:
     rollout.add_argument("--seed", type=int, default=0, help="random seed")
     rollout.set_defaults(func=_cmd_rollout)
 
+    study = sub.add_parser(
+        "study",
+        help="run a grid of tasks × learners × seeds and report it (rliable statistics)",
+        description="Run every cell of a study (one `seqil train` run and its test "
+        "evaluation per task, learner, seed and share of the demonstrations; finished cells "
+        "are skipped, so a study resumes), then write OUTPUT_DIR/report.md, report.json and "
+        "PNG figures: per task and aggregated over tasks on normalised scores (0 = a random "
+        "allowed-action policy, 1 = the oracle), mean, median, IQM and optimality gap with "
+        "stratified-bootstrap 95 %% intervals, performance profiles and the probability that "
+        "bc-X improves on X. Exit status 1 when some cell failed (the report covers the rest).",
+    )
+    study.add_argument("--config", required=True, help="the study YAML file (studies/*.yaml)")
+    study.add_argument("--jobs", type=int, default=None, help="cells at a time (default: config)")
+    study.add_argument("--output-dir", default=None, help="where the cells and report go")
+    study.add_argument("--dry-run", action="store_true", help="print the cells and stop")
+    study.add_argument(
+        "--report-only", action="store_true", help="rebuild the report from finished cells"
+    )
+    study.add_argument("--no-progress", action="store_true", help="no progress bar")
+    study.set_defaults(func=_cmd_study)
+
     data = sub.add_parser(
         "data",
         help="load a task's data (default, local path or hub name) and show a few examples",
@@ -270,6 +291,20 @@ def _cmd_data(args: argparse.Namespace) -> int:
         print(f"  source: {row['source']}")
         print(f"  target: {row['target']}")
     return 0
+
+
+def _cmd_study(args: argparse.Namespace) -> int:
+    from seqil.errors import SeqilError
+    from seqil.study import load_study, run_study
+
+    if args.jobs is not None and args.jobs < 1:
+        raise SeqilError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.dry_run and args.report_only:
+        raise SeqilError("give --dry-run or --report-only, not both")
+    config = load_study(args.config, jobs=args.jobs, output_dir=args.output_dir)
+    return run_study(
+        config, dry_run=args.dry_run, report_only=args.report_only, progress=not args.no_progress
+    )
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:

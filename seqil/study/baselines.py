@@ -1,0 +1,268 @@
+"""Normalisation anchors of a study: what a random policy and the oracle score on each task.
+
+A study's scores are normalised per task (docs/design.md §11.1) so that tasks with different
+metrics can be aggregated: 0 = a **random allowed-action policy** (uniform over the task's
+allowed actions at every step, EOS included where allowed: a random tag per word, a random
+order of the bag, random words), 1 = **the oracle** (the expert's output, which for every
+task is the encoded reference, scored by the task's own metrics against the raw
+references — so words lost to ``<unk>`` or truncation count against it, as they do against
+every policy). Beside them a task's **trivial policy** (all-``O`` tagging, the source order
+copied, the source's first k words) is measured for the "has BC learnt the task?" check.
+
+All are measured on the study's test split with the tokenizer of one finished cell of the
+task (every cell of a task trains the same tokenizer on the same data; the report flags a
+cell whose tokenizer differs), through the same evaluation as the cells
+(``seqil.evaluation.evaluate.evaluate_exposure`` for the random policy), and cached in
+``OUT/anchors.json`` with what they depend on, so a rerun measures nothing twice.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from seqil.errors import SeqilError
+from seqil.study.config import StudyConfig
+
+ANCHORS_FILE = "anchors.json"
+ANCHORS_FORMAT = "seqil.study_anchors"
+ANCHORS_VERSION = 1
+
+
+def anchor_key(task: str, fraction: float, shares_in_paths: bool) -> str:
+    """``ner`` or ``ner/train-0.1``: one anchor set per task and share (the share changes the
+    training split, hence the tokenizer the anchors are measured with)."""
+    from seqil.study.runner import share_label
+
+    return f"{task}/{share_label(fraction)}" if shares_in_paths else task
+
+
+def study_anchors(
+    config: StudyConfig, cells: Sequence[Any], *, log: Callable[[str], None] = print
+) -> dict[str, dict[str, Any]]:
+    """Anchors of every (task, share) with a finished cell, measured or read from the cache."""
+    from seqil.runs import write_json_atomic
+    from seqil.study.runner import tokenizer_digest
+
+    path = Path(config.output_dir) / ANCHORS_FILE
+    cached: dict[str, Any] = {}
+    if path.is_file():
+        try:
+            payload = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError:
+            payload = {}
+        if payload.get("format") == ANCHORS_FORMAT and payload.get("version") == ANCHORS_VERSION:
+            cached = payload.get("anchors", {})
+    anchors: dict[str, dict[str, Any]] = {}
+    changed = False
+    for fraction in config.train_fractions:
+        for task in config.tasks:
+            key = anchor_key(task.name, fraction, config.shares_in_paths)
+            finished = [
+                c for c in cells if c.task.name == task.name and c.fraction == fraction
+                and c.finished
+            ]  # fmt: skip
+            if not finished:
+                continue
+            run = finished[0].directory
+            signature = {
+                "run_config": _run_signature(run),
+                "split": config.test_split,
+                "max_examples": config.max_test_examples,
+                "anchor_seeds": config.anchor_seeds,
+                "tokenizer_digest": tokenizer_digest(run),
+            }
+            if cached.get(key, {}).get("signature") == signature:
+                anchors[key] = cached[key]
+                continue
+            log(f"measuring the normalisation anchors of {key} (random, oracle, trivial) ...")
+            started = time.perf_counter()
+            measured = measure_anchors(
+                run, split=config.test_split, max_examples=config.max_test_examples,
+                seeds=config.anchor_seeds, threads=config.threads,
+            )  # fmt: skip
+            anchors[key] = {"signature": signature, "run": str(run), **measured,
+                            "seconds": time.perf_counter() - started}  # fmt: skip
+            changed = True
+    if changed:
+        write_json_atomic(
+            path,
+            {"format": ANCHORS_FORMAT, "version": ANCHORS_VERSION,
+             "anchors": {**cached, **anchors}},
+        )  # fmt: skip
+    return anchors
+
+
+def _run_signature(run: Path) -> dict[str, Any]:
+    """What of a run's config decides its test split and tokenizer."""
+    from seqil.runs import read_run_config
+
+    saved = read_run_config(run)
+    keys = ("task", "data", "dataset", "task_options", "bag_constrained", "max_train_examples",
+            "tokenizer_kind", "vocab_size", "model")  # fmt: skip
+    return {key: saved.get(key) for key in keys}
+
+
+# ---------------------------------------------------------------------- measuring
+def load_test_split(run_dir: str | Path, split: str, max_examples: int | None) -> dict[str, Any]:
+    """The task, tokenizer and split of a run, loaded as ``run_evaluation`` loads them (the
+    task options and data saved with the run; the first ``max_examples`` rows)."""
+    from seqil.models import load_tokenizer
+    from seqil.runs import read_run_config
+    from seqil.tasks import get_task
+
+    run_dir = Path(run_dir)
+    saved = read_run_config(run_dir)
+    if not saved.get("task"):
+        raise SeqilError(f"{run_dir} is not a seqil run folder (no config.seqil.json)")
+    raw_options = saved.get("task_options") or {}
+    options = dict(json.loads(raw_options) if isinstance(raw_options, str) else raw_options)
+    if saved["task"] == "descramble" and "bag_constrained" in saved:
+        options.setdefault("bag_constrained", saved["bag_constrained"])
+    task = get_task(saved["task"], **options)
+    source: Any = saved.get("dataset")
+    if saved.get("data"):
+        parts = [p.strip() for p in str(saved["data"]).split(",") if p.strip()]
+        source = parts if len(parts) > 1 else parts[0]
+    raw = task.load(source, split=split)
+    if max_examples is not None:
+        raw = raw.select(range(min(max_examples, len(raw))))
+    tokenizer_dir = run_dir / "tokenizer"
+    tokenizer = load_tokenizer(str(tokenizer_dir if tokenizer_dir.is_dir() else run_dir))
+    vocab = len(tokenizer)
+    model_config = run_dir / "config.json"
+    if model_config.is_file():
+        vocab = int(json.loads(model_config.read_text(encoding="utf-8")).get("vocab_size", vocab))
+    encoded = task.encode(raw, tokenizer)
+    return {"task": task, "tokenizer": tokenizer, "raw": raw, "encoded": encoded,
+            "source": source, "saved": saved, "vocab_size": vocab}  # fmt: skip
+
+
+def measure_anchors(
+    run_dir: str | Path,
+    *,
+    split: str = "test",
+    max_examples: int | None = None,
+    seeds: int = 3,
+    threads: int | None = None,
+    batch_size: int = 64,
+) -> dict[str, Any]:
+    """The random policy's metrics (mean over ``seeds`` seeds, and each seed's), the
+    oracle's and the task's trivial policy's on a run's test split.
+
+    Returns ``{"examples", "random": {metric: value}, "random_seeds": [...], "oracle": {...},
+    "trivial": {"name", "metrics"} or None}``.
+    """
+    import datasets
+    import torch
+
+    from seqil.evaluation.evaluate import evaluate_exposure
+    from seqil.mdp.batching import strip_reference
+    from seqil.study.random_policy import RandomPolicy
+
+    if threads:
+        torch.set_num_threads(threads)
+    datasets.disable_progress_bars()
+    loaded = load_test_split(run_dir, split, max_examples)
+    task, tokenizer, raw, encoded = (loaded[k] for k in ("task", "tokenizer", "raw", "encoded"))
+    eos, pad = int(tokenizer.eos_token_id), int(tokenizer.pad_token_id)
+    references = [strip_reference(x, eos, pad) for x in encoded["labels"]]
+    sources = [strip_reference(x, eos, pad) for x in encoded["input_ids"]]
+
+    per_seed = []
+    for seed in range(seeds):
+        policy = RandomPolicy(loaded["vocab_size"], seed=seed, start_id=pad)
+        with torch.no_grad():
+            result = evaluate_exposure(
+                policy, task, tokenizer, encoded, raw, batch_size=batch_size,
+                vocab_size=loaded["vocab_size"], progress=False,
+            )  # fmt: skip
+        per_seed.append(result.metrics["greedy"])
+    random_mean = {
+        key: float(np.mean([m[key] for m in per_seed]))
+        for key in per_seed[0]
+        if all(isinstance(m.get(key), (int, float)) for m in per_seed)
+    }
+    oracle = score_outputs(task, tokenizer, raw, references, references)
+    trivial = None
+    make = TRIVIAL.get(task.name)
+    if make is not None:
+        made = make(loaded, references, sources)
+        if made is not None:
+            name, outputs = made
+            trivial = {
+                "name": name,
+                "metrics": score_outputs(task, tokenizer, raw, outputs, references),
+            }
+    return {"examples": len(raw), "random": random_mean, "random_seeds": per_seed,
+            "oracle": oracle, "trivial": trivial}  # fmt: skip
+
+
+def score_outputs(
+    task: Any,
+    tokenizer: Any,
+    raw: Any,
+    outputs: Sequence[Sequence[int]],
+    references: Sequence[Sequence[int]],
+) -> dict[str, float]:
+    """The task's metrics of token-id outputs, as the evaluation computes them for a policy:
+    the decoded outputs against the raw references, and the token scores (mean) against the
+    encoded references."""
+    predictions = [task.decode(list(o), tokenizer) for o in outputs]
+    metrics = {
+        key: float(value)
+        for key, value in task.compute_metrics(
+            predictions, [list(r) for r in raw["references"]]
+        ).items()
+    }
+    for name, values in task.token_scores([list(o) for o in outputs], references).items():
+        metrics[name] = float(np.mean(values))
+    return metrics
+
+
+# ---------------------------------------------------------------------- trivial policies
+def _all_o(loaded: dict[str, Any], references: list, sources: list) -> tuple[str, list] | None:
+    tokenizer = loaded["tokenizer"]
+    if "O" not in tokenizer.get_vocab():
+        return None
+    o_id = int(tokenizer.convert_tokens_to_ids("O"))
+    return "all-O (majority tag)", [[o_id] * len(r) for r in references]
+
+
+def _copy_source(loaded: dict[str, Any], references: list, sources: list) -> tuple[str, list]:
+    return "source order copied", [list(s) for s in sources]
+
+
+def _lead(loaded: dict[str, Any], references: list, sources: list) -> tuple[str, list]:
+    """The source's first k tokens, k = the mean word count of the run's training summaries
+    (so the test split chooses nothing)."""
+    task, saved = loaded["task"], loaded["saved"]
+    train = task.load(loaded["source"], split="train")
+    if saved.get("max_train_examples"):
+        train = train.select(range(min(int(saved["max_train_examples"]), len(train))))
+    k = max(1, round(float(np.mean([len(refs[0].split()) for refs in train["references"]]))))
+    return f"lead-{k} (first {k} source words)", [list(s[:k]) for s in sources]
+
+
+#: The trivial policy of each task: (name, token-id outputs) from the loaded split.
+TRIVIAL: dict[str, Callable[[dict[str, Any], list, list], tuple[str, list] | None]] = {
+    "ner": _all_o,
+    "descramble": _copy_source,
+    "summarize": _lead,
+}
+
+
+def normalise(score: float, random: float, oracle: float) -> float:
+    """(score − random) / (oracle − random): 0 = the random policy, 1 = the oracle."""
+    span = oracle - random
+    if not np.isfinite(span) or abs(span) < 1e-12:
+        raise SeqilError(
+            f"the oracle ({oracle:.4g}) and the random policy ({random:.4g}) score the same: "
+            "this metric cannot be normalised on this task; choose another metric"
+        )
+    return (score - random) / span

@@ -1,0 +1,148 @@
+"""The normalisation anchors: the random allowed-action policy, the oracle, the trivial policy."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from seqil.study.baselines import measure_anchors, score_outputs, study_anchors
+from seqil.study.random_policy import RandomPolicy
+
+
+def make_run(folder: Path, task_name: str, train_rows: int = 120) -> Path:
+    """A run folder as `seqil train` leaves it, untrained (the anchors read only its task,
+    data and tokenizer)."""
+    from seqil.models import build_default_model
+    from seqil.tasks import get_task
+
+    task = get_task(task_name)
+    train = task.load(split="train").select(range(train_rows))
+    tokenizer = task.build_tokenizer(train)
+    model = build_default_model(
+        len(tokenizer), pad_id=tokenizer.pad_token_id, eos_id=tokenizer.eos_token_id
+    )
+    model.save_pretrained(folder)
+    tokenizer.save_pretrained(folder / "tokenizer")
+    config = {"task": task_name, "data": None, "max_train_examples": train_rows}
+    if task_name == "descramble":
+        config["bag_constrained"] = True
+    (folder / "config.seqil.json").write_text(json.dumps(config), encoding="utf-8")
+    return folder
+
+
+def test_the_random_policy_draws_uniformly_from_the_allowed_actions() -> None:
+    allowed = torch.zeros(4, 10, dtype=torch.bool)
+    allowed[:, [2, 5, 7]] = True
+    allowed[:, 1] = True  # EOS, allowed: a row may stop at any step
+
+    def actions(source: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        return allowed[: source.shape[0]]
+
+    policy = RandomPolicy(10, seed=0)
+    counts = torch.zeros(10)
+    for _ in range(200):
+        for row in policy.greedy(torch.ones(4, 3, dtype=torch.long), torch.ones(4, 3),
+                                 actions=actions, max_length=5, eos_id=1, pad_id=0):  # fmt: skip
+            for token in row:
+                counts[token] += 1
+    assert set(torch.nonzero(counts).ravel().tolist()) == {2, 5, 7}
+    shares = counts[[2, 5, 7]] / counts.sum()
+    assert torch.all((shares - 1 / 3).abs() < 0.05), shares
+    again = RandomPolicy(10, seed=0).greedy(
+        torch.ones(4, 3, dtype=torch.long),
+        torch.ones(4, 3),
+        actions=actions,
+        max_length=5,
+        eos_id=1,
+        pad_id=0,
+    )
+    first = RandomPolicy(10, seed=0).greedy(
+        torch.ones(4, 3, dtype=torch.long),
+        torch.ones(4, 3),
+        actions=actions,
+        max_length=5,
+        eos_id=1,
+        pad_id=0,
+    )
+    assert again == first  # seeded
+
+
+def test_descrambling_anchors(tmp_path: Path) -> None:
+    run = make_run(tmp_path / "run", "descramble")
+    anchors = measure_anchors(run, split="test", max_examples=30, seeds=2)
+    assert anchors["examples"] == 30 and len(anchors["random_seeds"]) == 2
+    # The oracle's output is the encoded reference: token Kendall tau exactly 1.
+    assert anchors["oracle"]["token_kendall_tau"] == 1.0
+    random_tau = anchors["random"]["token_kendall_tau"]
+    assert -0.3 < random_tau < 0.5  # a random order of the bag
+    assert random_tau == pytest.approx(
+        sum(s["token_kendall_tau"] for s in anchors["random_seeds"]) / 2
+    )
+    assert anchors["trivial"]["name"] == "source order copied"
+    assert anchors["trivial"]["metrics"]["token_kendall_tau"] < 1.0
+
+
+def test_ner_anchors(tmp_path: Path) -> None:
+    run = make_run(tmp_path / "run", "ner")
+    anchors = measure_anchors(run, split="test", max_examples=40, seeds=1)
+    assert anchors["oracle"]["span_f1"] == pytest.approx(1.0)
+    assert anchors["trivial"]["name"] == "all-O (majority tag)"
+    assert anchors["trivial"]["metrics"]["span_f1"] == 0.0
+    assert 0.0 <= anchors["random"]["span_f1"] < 0.5
+    assert anchors["random"]["token_accuracy"] < anchors["oracle"]["token_accuracy"]
+
+
+def test_scoring_outputs_matches_the_evaluation(tmp_path: Path) -> None:
+    """The oracle and trivial anchors are scored as the evaluation scores a policy."""
+    from seqil.evaluation.evaluate import evaluate_exposure
+    from seqil.study.baselines import load_test_split
+
+    run = make_run(tmp_path / "run", "descramble")
+    loaded = load_test_split(run, "test", 20)
+    result = evaluate_exposure(
+        RandomPolicy(loaded["vocab_size"], seed=3, start_id=loaded["tokenizer"].pad_token_id),
+        loaded["task"], loaded["tokenizer"], loaded["encoded"], loaded["raw"], progress=False,
+        vocab_size=loaded["vocab_size"],
+    )  # fmt: skip
+    again = score_outputs(loaded["task"], loaded["tokenizer"], loaded["raw"], result.outputs,
+                          result.references)  # fmt: skip
+    expected = {k: v for k, v in result.metrics["greedy"].items() if k != "oracle_loss"}
+    assert again == pytest.approx(expected)
+
+
+def test_anchors_are_measured_once(tmp_path: Path, monkeypatch) -> None:
+    from seqil.study import baselines
+    from seqil.study.config import parse_study
+    from seqil.study.runner import SCORE_FILE, plan
+
+    config = parse_study({"output_dir": str(tmp_path), "tasks": ["descramble"],
+                          "learners": ["bc"], "seeds": [0, 1]})  # fmt: skip
+    cells = plan(config, check=False)
+    for cell in cells:
+        cell.directory.mkdir(parents=True)
+        (cell.directory / SCORE_FILE).write_text("{}", encoding="utf-8")
+    calls = []
+
+    def measure(run, **kwargs):
+        calls.append(run)
+        return {"examples": 1, "random": {"m": 0.0}, "oracle": {"m": 1.0}, "trivial": None}
+
+    monkeypatch.setattr(baselines, "measure_anchors", measure)
+    first = study_anchors(config, cells, log=lambda _: None)
+    assert calls == [cells[0].directory] and set(first) == {"descramble"}
+    assert study_anchors(config, cells, log=lambda _: None) == first
+    assert len(calls) == 1  # cached in anchors.json
+    changed = parse_study(
+        {
+            "output_dir": str(tmp_path),
+            "tasks": ["descramble"],
+            "learners": ["bc"],
+            "seeds": [0, 1],
+            "max_test_examples": 5,
+        }
+    )
+    study_anchors(changed, cells, log=lambda _: None)
+    assert len(calls) == 2  # another test split: measured again
