@@ -25,6 +25,8 @@ ALGORITHMS: dict[str, tuple[str, str]] = {
     "gnmt_mixed": ("seqil.algorithms.gnmt_mixed", "GNMTMixedConfig"),
     "mixer": ("seqil.algorithms.mixer", "MixerConfig"),
     "bc_rl": ("seqil.algorithms.bc_rl", "BCRLConfig"),
+    "knn": ("seqil.algorithms.knn", "KNNConfig"),
+    "lwl": ("seqil.algorithms.lwl", "LWLConfig"),
     "cr": ("seqil.algorithms.cr", "CRConfig"),
     "bc-cr": ("seqil.algorithms.cr", "BCCRConfig"),
     "red": ("seqil.algorithms.red", "REDConfig"),

@@ -26,13 +26,21 @@ def _check_local(name_or_path: str | os.PathLike) -> str:
 def load_model(name_or_path: str | os.PathLike, trust_remote_code: bool = False) -> PreTrainedModel:
     """``AutoModelForSeq2SeqLM.from_pretrained`` for a hub name or a ``save_pretrained`` folder.
 
+    A folder saved by a lazy learner (``knn`` / ``lwl``: it holds ``lazy.json``) loads as its
+    acting policy, a ``seqil.models.lazy.LazyPolicy`` over the frozen feature model, so
+    ``seqil evaluate`` judges what the learner built.
+
     ``trust_remote_code`` stays off unless asked for: it runs Python code that comes with the
     model. Errors (a missing folder, an unreachable hub, a model that is not seq2seq) become
     SeqilError naming what was asked for.
     """
     from transformers import AutoModelForSeq2SeqLM
 
+    from seqil.models.lazy import is_lazy_folder, load_lazy_policy
+
     target = _check_local(name_or_path)
+    if os.path.isdir(target) and is_lazy_folder(target):
+        return load_lazy_policy(target, trust_remote_code=trust_remote_code)
     try:
         return AutoModelForSeq2SeqLM.from_pretrained(target, trust_remote_code=trust_remote_code)
     except (OSError, ValueError, KeyError) as error:

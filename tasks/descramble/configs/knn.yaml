@@ -1,0 +1,12 @@
+# kNN imitation on word descrambling: store the expert's (decoder state, action) pairs of every
+# training reference and act by the majority action of the k nearest stored states.
+# The decoder states come from a frozen BC policy: pass a `seqil train --algo bc` run
+# folder as --model, or leave it unset to train BC here first with bc.yaml's recipe.
+task: descramble
+num_train_epochs: 10
+learning_rate: 0.001
+per_device_train_batch_size: 32
+bag_constrained: true
+k: 5
+tie_epsilon: 0.0001
+index: auto
