@@ -7,37 +7,23 @@ lazy learners' nearest-neighbour store all see a state s_t = (x, ŷ_<t) the same
                 input [start] + ŷ_<t (the source enters through its encoder),
     φ(s_t, a) = [φ(s_t); E_out[a]]  with E_out[a] that copy's output-embedding row of a.
 
-The frozen copy is the run's starting policy — ``--model`` (e.g. a BC run folder, the
-talk's setting) or the freshly built tiny T5 — taken once, before any update, and never
-trained. It carries no information about the example's reference beyond what a pair itself
-shows: an expert pair is the reference prefix and its next token, a policy pair the
-policy's own prefix and action, and φ reads nothing else (docs/design.md §4.11).
+φ(s_t) is ``seqil.models.features.decoder_states`` — the same numbers the lazy learners
+(knn, lwl) store and query. The frozen copy is the run's starting policy — ``--model``
+(e.g. a BC run folder, the talk's setting) or the freshly built tiny T5 — taken once,
+before any update, and never trained. It carries no information about the example's
+reference beyond what a pair itself shows: an expert pair is the reference prefix and its
+next token, a policy pair the policy's own prefix and action, and φ reads nothing else
+(docs/design.md §4.11). (The lazy learners freeze a BC-trained policy instead: their
+features must already separate the expert's states.)
 """
 
 from __future__ import annotations
 
 import copy
-from typing import Any
 
 import torch
 
-
-@torch.no_grad()
-def decoder_states(
-    model: Any,
-    input_ids: torch.Tensor,
-    attention_mask: torch.Tensor,
-    decoder_input_ids: torch.Tensor,
-) -> torch.Tensor:
-    """[B, T, d] the last decoder hidden state of ``model`` at every position of
-    ``decoder_input_ids`` [B, T] (position t has read decoder inputs 0..t), no gradient."""
-    out = model(
-        input_ids=input_ids,
-        attention_mask=attention_mask,
-        decoder_input_ids=decoder_input_ids,
-        output_hidden_states=True,
-    )
-    return out.decoder_hidden_states[-1].float()
+from seqil.models.features import decoder_states
 
 
 class StateFeatures:
