@@ -124,3 +124,13 @@ def test_the_shipped_tiny_study() -> None:
     config = load_study(ROOT / "studies" / "tiny.yaml")
     assert [t.name for t in config.tasks] == ["descramble"] and config.tasks[0].data is None
     assert len(config.learners) == 2 and len(config.seeds) == 2
+
+
+def test_the_shipped_reduced_ner_grid() -> None:
+    """studies/ner-reduced.yaml (tasks/ner/README.md's table): the twelve learners, 3 seeds
+    (the project's floor), one step budget for the whole task."""
+    config = load_study(ROOT / "studies" / "ner-reduced.yaml")
+    assert [learner.name for learner in config.learners] == TALK_LEARNERS
+    assert [t.task for t in config.tasks] == ["ner"] and len(config.seeds) == 3
+    assert config.tasks[0].options["max_steps"] == 150
+    assert not any("max_steps" in learner.options for learner in config.learners)
