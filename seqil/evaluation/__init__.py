@@ -92,6 +92,13 @@ def run_evaluation(
         raw = raw.select(range(min(max_examples, len(raw))))
 
     policy_model, tokenizer = load_policy(model, trust_remote_code=trust_remote_code)
+    widths = sorted(set(int(b) for b in beams))
+    if widths and widths[-1] > 1 and not getattr(policy_model, "supports_beam_search", True):
+        # Before any pass: a greedy decode of the whole split would be wasted otherwise.
+        raise SeqilError(
+            f"{model} holds a {type(policy_model).__name__}, which has no beam search: "
+            f"evaluate it with --beams 1 (asked for {','.join(map(str, widths))})"
+        )
     encoded = the_task.encode(raw, tokenizer)
     vocab = int(policy_model.config.vocab_size)
     teacher_policy = None

@@ -285,6 +285,9 @@ class LazyPolicy(torch.nn.Module):
         feature_model: where the features come from (recorded in ``lazy.json``).
     """
 
+    supports_beam_search = False
+    """Read by ``seqil evaluate`` to refuse ``--beams`` > 1 before any decoding."""
+
     def __init__(
         self,
         model: torch.nn.Module,

@@ -72,7 +72,13 @@ def test_evaluate_on_the_run_folder_reproduces_its_dev_metrics(ner_knn, tmp_path
     assert (tmp_path / "eval" / "report.md").is_file()
 
 
-def test_evaluate_cli_refuses_beams_clearly(ner_knn, capsys) -> None:
+def test_evaluate_cli_refuses_beams_clearly(ner_knn, capsys, monkeypatch) -> None:
+    import seqil.evaluation.evaluate as evaluate_module
+
+    def no_pass(*args, **kwargs):
+        raise AssertionError("the beam width must be refused before any decoding pass")
+
+    monkeypatch.setattr(evaluate_module, "evaluate_exposure", no_pass)
     _, out = ner_knn
     code = main(["evaluate", "--model", str(out), "--split", "validation", "--max-examples", "4",
                  "--beams", "1,3"])  # fmt: skip
