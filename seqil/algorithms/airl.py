@@ -44,9 +44,17 @@ import torch
 import torch.nn.functional as F
 
 from seqil.algorithms.features import StateFeatures
-from seqil.algorithms.gail import AdamReward, features_device, masked_mean, require_bc_steps
 from seqil.algorithms.setup import Prepared
-from seqil.algorithms.token_rl import PairBatch, TokenRLConfig, pair_mlp, train_token_rl
+from seqil.algorithms.token_rl import (
+    AdamReward,
+    PairBatch,
+    TokenRLConfig,
+    features_device,
+    masked_mean,
+    pair_mlp,
+    require_bc_steps,
+    train_token_rl,
+)
 
 
 @dataclass

@@ -19,8 +19,7 @@ import torch
 
 from seqil.algorithms.features import StateFeatures
 from seqil.algorithms.setup import Prepared
-from seqil.algorithms.token_rl import PairBatch, TokenRLConfig, train_token_rl
-from seqil.errors import SeqilError
+from seqil.algorithms.token_rl import PairBatch, TokenRLConfig, require_bc_steps, train_token_rl
 
 
 @dataclass
@@ -38,8 +37,7 @@ class BCCRConfig(CRConfig):
     bc_steps: int = field(default=1, metadata={"help": "BC steps per cycle (>= 1)"})
 
     def __post_init__(self) -> None:
-        if self.bc_steps < 1:
-            raise SeqilError("bc-cr needs bc_steps >= 1 (use cr for the RL update alone)")
+        require_bc_steps(self, "cr")
         super().__post_init__()
 
 

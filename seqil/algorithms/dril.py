@@ -56,7 +56,13 @@ import torch
 from seqil.algorithms.features import StateFeatures
 from seqil.algorithms.rl import masked_log_probs
 from seqil.algorithms.setup import Prepared
-from seqil.algorithms.token_rl import PairBatch, TokenRLConfig, decoder_inputs, train_token_rl
+from seqil.algorithms.token_rl import (
+    PairBatch,
+    TokenRLConfig,
+    decoder_inputs,
+    masked_mean,
+    train_token_rl,
+)
 from seqil.errors import SeqilError
 from seqil.mdp.actions import state_masks
 from seqil.mdp.batching import IGNORE_INDEX
@@ -230,12 +236,6 @@ def _stack_rows(batches: Sequence[PairBatch], pad_id: int) -> tuple[torch.Tensor
     )
 
 
-def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> float:
-    """Mean of ``values`` where ``mask`` is True (0 where there is none), as a float."""
-    total = torch.where(mask, values, torch.zeros_like(values)).sum()
-    return float(total / mask.sum().clamp(min=1))
-
-
 # ---------------------------------------------------------------------- the reward model
 class EnsembleDisagreement:
     """r(s, a) = −C_clip(s, a) from a fixed ensemble (module docstring).
@@ -295,10 +295,10 @@ class EnsembleDisagreement:
         expert_cost = clipped_cost(expert_var, self.threshold)
         policy_cost = clipped_cost(policy_var, self.threshold)
         return {
-            "expert_variance": masked_mean(expert_var, expert.mask),
-            "policy_variance": masked_mean(policy_var, policy.mask),
-            "expert_cost": masked_mean(expert_cost, expert.mask),
-            "policy_cost": masked_mean(policy_cost, policy.mask),
+            "expert_variance": float(masked_mean(expert_var, expert.mask)),
+            "policy_variance": float(masked_mean(policy_var, policy.mask)),
+            "expert_cost": float(masked_mean(expert_cost, expert.mask)),
+            "policy_cost": float(masked_mean(policy_cost, policy.mask)),
             "threshold": self.threshold,
         }
 

@@ -30,7 +30,6 @@ dict of tensors — is shared with ``airl``.
 
 from __future__ import annotations
 
-from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -40,15 +39,15 @@ import torch.nn.functional as F
 from seqil.algorithms.features import StateFeatures
 from seqil.algorithms.setup import Prepared
 from seqil.algorithms.token_rl import (
+    AdamReward,
     PairBatch,
     TokenRLConfig,
-    nan_guard,
+    features_device,
+    masked_mean,
     pair_mlp,
+    require_bc_steps,
     train_token_rl,
 )
-from seqil.errors import SeqilError
-
-ADAM_PREFIX = "adam."
 
 
 @dataclass
@@ -57,15 +56,6 @@ class GAILConfig(TokenRLConfig):
     ``reward_learning_rate`` and ``reward_updates``."""
 
     algo: str = field(default="gail", metadata={"help": "the learner"})
-
-
-def require_bc_steps(config: TokenRLConfig, plain: str) -> None:
-    """A bc-X config must interleave BC steps (bc_steps >= 1); ``plain`` is X."""
-    if config.bc_steps < 1:
-        raise SeqilError(
-            f"{config.algo} needs bc_steps >= 1 (use {plain} for the RL update alone), "
-            f"got {config.bc_steps}"
-        )
 
 
 @dataclass
@@ -81,12 +71,6 @@ class BCGAILConfig(GAILConfig):
 
 
 # ---------------------------------------------------------------------- by-hand pieces
-def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean of ``values`` over the positions where ``mask`` is True (0 when there is none)."""
-    total = torch.where(mask, values, torch.zeros_like(values)).sum()
-    return total / mask.sum().clamp(min=1)
-
-
 def gail_discriminator_loss(
     policy_logits: torch.Tensor,
     policy_mask: torch.Tensor,
@@ -104,96 +88,6 @@ def gail_discriminator_loss(
 def gail_reward(logits: torch.Tensor) -> torch.Tensor:
     """r = −log D = −logσ(logit) (= softplus(−logit)): positive, large where D → 0 (expert)."""
     return -F.logsigmoid(logits)
-
-
-# ---------------------------------------------------------------------- networks + Adam
-class AdamReward:
-    """Learnt reward networks trained by their own Adam optimizer.
-
-    ``state_dict`` is one flat dict of tensors (safetensors holds nothing else): the networks'
-    parameters under their names (``<network>.<layer>.weight``), and — once Adam has taken a
-    step — its per-parameter moments and step counts under ``adam.<i>.<key>``. The networks
-    are required on load; the Adam entries are optional: a file without them (written before
-    the first update, or by hand) restores the networks and leaves Adam fresh, which only
-    changes the size of the next few steps. Adam's hyperparameters come from the config, not
-    the file.
-
-    The networks follow the pairs' device (the Trainer places the policy, and with it the
-    features, after this object is built); Adam's moments move with them.
-
-    Args:
-        networks: the named modules to train.
-        learning_rate: Adam's learning rate.
-        device: where to build them (the features' device).
-    """
-
-    what = "reward model"  # the subclass's name in error messages
-
-    def __init__(
-        self,
-        networks: dict[str, torch.nn.Module],
-        learning_rate: float,
-        device: torch.device | str = "cpu",
-    ) -> None:
-        self.networks = torch.nn.ModuleDict(networks).to(device).float()
-        self.optimizer = torch.optim.Adam(self.networks.parameters(), lr=learning_rate)
-        self.device = torch.device(device)
-
-    # -- placement and precision
-    def place(self, device: torch.device) -> None:
-        """Move the networks (in place: Adam keeps the same parameters) and Adam's moments."""
-        device = torch.device(device)
-        if device == self.device:
-            return
-        self.networks.to(device)
-        for state in self.optimizer.state.values():
-            for key, value in state.items():
-                if key != "step" and isinstance(value, torch.Tensor):
-                    state[key] = value.to(device)
-        self.device = device
-
-    def full_precision(self, batch: PairBatch) -> AbstractContextManager[Any]:
-        """Autocast off on ``batch``'s device (the networks moved there first): they train in
-        float32 whatever the Trainer's mixed precision (no grad scaler guards this Adam)."""
-        self.place(batch.pairs.device)
-        return torch.autocast(device_type=self.device.type, enabled=False)
-
-    def step(self, loss: torch.Tensor) -> None:
-        """One Adam step on ``loss`` (only the networks' gradients are touched)."""
-        nan_guard(loss.detach(), f"the {self.what} loss")
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
-
-    # -- resume
-    def state_dict(self) -> dict[str, torch.Tensor]:
-        out = {name: value.detach() for name, value in self.networks.state_dict().items()}
-        for index, state in self.optimizer.state_dict()["state"].items():
-            for key, value in state.items():
-                tensor = value if isinstance(value, torch.Tensor) else torch.tensor(value)
-                out[f"{ADAM_PREFIX}{index}.{key}"] = tensor.detach()
-        return out
-
-    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        networks = {k: v for k, v in state.items() if not k.startswith(ADAM_PREFIX)}
-        try:
-            self.networks.load_state_dict(networks, strict=True)
-        except RuntimeError as error:
-            lines = [line.strip() for line in str(error).splitlines()[1:] if line.strip()]
-            detail = "; ".join(lines)
-            detail = detail if len(detail) <= 300 else detail[:297] + "..."
-            raise SeqilError(
-                f"the saved reward model does not fit this {self.what} (another learner, or "
-                f"another reward_hidden?): {detail}"
-            ) from None
-        moments: dict[int, dict[str, torch.Tensor]] = {}
-        for key, value in state.items():
-            if key.startswith(ADAM_PREFIX):
-                index, name = key[len(ADAM_PREFIX) :].split(".", 1)
-                moments.setdefault(int(index), {})[name] = value
-        if moments:
-            groups = self.optimizer.state_dict()["param_groups"]
-            self.optimizer.load_state_dict({"state": moments, "param_groups": groups})
 
 
 class GAILDiscriminator(AdamReward):
@@ -242,11 +136,6 @@ class GAILDiscriminator(AdamReward):
         return torch.where(policy.mask, reward, torch.zeros_like(reward))
 
 
-def features_device(features: StateFeatures) -> torch.device:
-    """Where the frozen feature model (and so every pair) lives now."""
-    return next(features.model.parameters()).device
-
-
 def make_reward_model(
     prepared: Prepared, config: TokenRLConfig, features: StateFeatures
 ) -> GAILDiscriminator:
@@ -264,14 +153,11 @@ def train(config: GAILConfig) -> dict[str, Any]:
 
 
 __all__ = [
-    "AdamReward",
     "BCGAILConfig",
     "GAILConfig",
     "GAILDiscriminator",
     "gail_discriminator_loss",
     "gail_reward",
     "make_reward_model",
-    "masked_mean",
-    "require_bc_steps",
     "train",
 ]

@@ -49,13 +49,15 @@ from typing import Any
 import torch
 
 from seqil.algorithms.features import StateFeatures
-from seqil.algorithms.gail import AdamReward
 from seqil.algorithms.setup import Prepared
 from seqil.algorithms.token_rl import (
+    AdamReward,
     PairBatch,
     TokenRLConfig,
+    masked_mean,
     nan_guard,
     pair_mlp,
+    require_bc_steps,
     train_token_rl,
 )
 from seqil.errors import SeqilError
@@ -99,10 +101,7 @@ class BCREDConfig(REDConfig):
     bc_steps: int = field(default=1, metadata={"help": "BC steps per cycle (>= 1)"})
 
     def __post_init__(self) -> None:
-        if self.bc_steps < 1:
-            raise SeqilError(
-                f"bc-red needs bc_steps >= 1 (use red for the RL update alone), got {self.bc_steps}"
-            )
+        require_bc_steps(self, "red")
         super().__post_init__()
 
 
@@ -115,12 +114,6 @@ def distillation_error(predicted: torch.Tensor, target: torch.Tensor) -> torch.T
 def red_reward(error: torch.Tensor, sigma: float) -> torch.Tensor:
     """r = exp(−σ · error): 1 where the predictor matches the random network, → 0 far away."""
     return torch.exp(-sigma * error)
-
-
-def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean of ``values`` where ``mask`` is True (0 where there is none)."""
-    total = torch.where(mask, values, torch.zeros_like(values)).sum()
-    return total / mask.sum().clamp(min=1)
 
 
 # ---------------------------------------------------------------------- the reward model

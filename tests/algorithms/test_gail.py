@@ -17,9 +17,8 @@ from seqil.algorithms.gail import (
     GAILDiscriminator,
     gail_discriminator_loss,
     gail_reward,
-    masked_mean,
 )
-from seqil.algorithms.token_rl import REWARD_MODEL_FILE, PairBatch
+from seqil.algorithms.token_rl import REWARD_MODEL_FILE, PairBatch, masked_mean
 from seqil.errors import SeqilError
 
 
