@@ -133,6 +133,15 @@ class StepwisePolicy:
     ) -> torch.Tensor:
         raise NotImplementedError
 
+    def next_scores(
+        self, input_ids: torch.Tensor, attention_mask: torch.Tensor, tokens: torch.Tensor
+    ) -> torch.Tensor:
+        """[B, V] scores of the next action after the prefix ``tokens`` [B, t]: by default the
+        last position of ``logits`` on the whole prefix (override when cheaper)."""
+        start = torch.full((tokens.shape[0], 1), self.start_id, dtype=torch.long)
+        decoder = torch.cat([start, tokens], dim=1)
+        return self.logits(input_ids, attention_mask, decoder)[:, -1]
+
     def greedy(
         self, input_ids: torch.Tensor, attention_mask: torch.Tensor, *, actions: Any,
         max_length: int, eos_id: int, pad_id: int,
@@ -141,8 +150,7 @@ class StepwisePolicy:
         tokens = torch.full((batch, 0), pad_id, dtype=torch.long)
         done = torch.zeros(batch, dtype=torch.bool)
         for _ in range(max_length):
-            decoder = torch.cat([torch.full((batch, 1), self.start_id), tokens], dim=1)
-            scores = self.logits(input_ids, attention_mask, decoder)[:, -1]
+            scores = self.next_scores(input_ids, attention_mask, tokens)
             allowed = actions(input_ids, tokens)[:, : scores.shape[-1]]
             action = scores.masked_fill(~allowed, float("-inf")).argmax(-1)
             action = torch.where(done, torch.full_like(action, pad_id), action)

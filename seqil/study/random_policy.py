@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import torch
 
 from seqil.evaluation.policies import StepwisePolicy
@@ -14,7 +12,7 @@ class RandomPolicy(StepwisePolicy):
 
     The argmax of i.i.d. uniform scores under the task's mask is a uniform draw from the
     allowed set, so the evaluation's masked greedy decode of these scores is the random
-    policy. ``greedy`` draws only the current step's scores (the base class re-scores the
+    policy. ``next_scores`` draws only the current step's scores (the base class re-scores the
     whole prefix at every step, which a random policy need not do); ``logits`` gives the
     teacher-forced pass its scores.
     """
@@ -30,28 +28,8 @@ class RandomPolicy(StepwisePolicy):
         batch, steps = decoder_input_ids.shape
         return torch.rand((batch, steps, self.vocab_size), generator=self.generator)
 
-    def greedy(
-        self, input_ids: torch.Tensor, attention_mask: torch.Tensor, *, actions: Any,
-        max_length: int, eos_id: int, pad_id: int,
-    ) -> list[list[int]]:  # fmt: skip
-        batch = input_ids.shape[0]
-        tokens = torch.full((batch, 0), pad_id, dtype=torch.long)
-        done = torch.zeros(batch, dtype=torch.bool)
-        for _ in range(max_length):
-            allowed = actions(input_ids, tokens)[:, : self.vocab_size]
-            scores = torch.rand((batch, allowed.shape[1]), generator=self.generator)
-            action = scores.masked_fill(~allowed, -1.0).argmax(-1)
-            action = torch.where(done, torch.full_like(action, pad_id), action)
-            tokens = torch.cat([tokens, action[:, None]], dim=1)
-            done = done | (action == eos_id)
-            if bool(done.all()):
-                break
-        outputs = []
-        for row in tokens.tolist():
-            out = []
-            for token in row:
-                if token in (eos_id, pad_id):
-                    break
-                out.append(token)
-            outputs.append(out)
-        return outputs
+    def next_scores(
+        self, input_ids: torch.Tensor, attention_mask: torch.Tensor, tokens: torch.Tensor
+    ) -> torch.Tensor:
+        # Only the current step's draws: the base class would score the whole prefix.
+        return torch.rand((input_ids.shape[0], self.vocab_size), generator=self.generator)
