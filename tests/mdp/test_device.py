@@ -26,7 +26,7 @@ from seqil.mdp.rollin import OracleExpert, roll_in
 from seqil.models import build_default_model
 from seqil.oracles import get_oracle
 
-PAD, EOS, V = 0, 1, 24
+PAD, EOS, V = 0, 1, 24  # the toy vocabulary of conftest.py's model and batch
 READS = ("cpu", "item", "tolist", "numpy", "nonzero", "__bool__", "__int__", "__float__")
 READS += ("__index__",)
 
@@ -126,21 +126,7 @@ def _assert_no_syncs(counter: HostSyncs, min_steps: int = 3) -> None:
     assert counter.calls == [], f"host syncs inside the step loop: {counter.calls}"
 
 
-# ---------------------------------------------------------------------- a toy model
-
-
-@pytest.fixture(scope="module")
-def model():
-    torch.manual_seed(0)
-    return build_default_model(V, pad_id=PAD, eos_id=EOS).eval()
-
-
-@pytest.fixture(scope="module")
-def batch():
-    g = torch.Generator().manual_seed(1)
-    source = torch.randint(3, V, (6, 7), generator=g)
-    references = torch.randint(3, V, (6, 5), generator=g)
-    return source, torch.ones_like(source), references, torch.tensor([5, 4, 3, 5, 2, 1])
+# ------------------------------------------------------------ on the toy model (conftest.py)
 
 
 def test_the_counter_sees_a_sync(monkeypatch, model, batch) -> None:

@@ -10,21 +10,7 @@ from seqil.mdp.rollin import OracleExpert, roll_in
 from seqil.models import build_default_model
 from seqil.oracles import get_oracle
 
-PAD, EOS, V = 0, 1, 24
-
-
-@pytest.fixture(scope="module")
-def model():
-    torch.manual_seed(0)
-    return build_default_model(V, pad_id=PAD, eos_id=EOS).eval()
-
-
-@pytest.fixture(scope="module")
-def batch():
-    g = torch.Generator().manual_seed(1)
-    source = torch.randint(3, V, (6, 7), generator=g)
-    references = torch.randint(3, V, (6, 5), generator=g)
-    return source, torch.ones_like(source), references, torch.tensor([5, 4, 3, 5, 2, 1])
+PAD, EOS, V = 0, 1, 24  # the toy vocabulary of conftest.py's model and batch
 
 
 def test_greedy_equals_generate(model, batch) -> None:
