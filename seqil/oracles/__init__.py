@@ -17,6 +17,8 @@ name               exact   loss (1 − metric for metric-based oracles)      opt
 ``bleu``           no      1 − smoothed sentence BLEU-4 (best suffix)      –
 ``gleu``           no      1 − sentence GLEU (best suffix)                 –
 ``rouge_2``        no      1 − ROUGE-2 F1 (best suffix)                    –
+``span``           yes     FP + FN over exact IOB2 spans + length diff.    ``tags`` (id →
+                                                                           tag name)
 =================  ======  ==============================================  ===============
 """
 
@@ -32,6 +34,7 @@ from seqil.oracles.edit_distance import EditDistanceOracle
 from seqil.oracles.hamming import HammingOracle
 from seqil.oracles.kendall_tau import KendallTauOracle
 from seqil.oracles.rouge import Rouge1Oracle, RougeLOracle
+from seqil.oracles.span import SpanOracle
 
 _ORACLES: dict[str, type[Oracle]] = {
     cls.name: cls
@@ -44,6 +47,7 @@ _ORACLES: dict[str, type[Oracle]] = {
         BleuOracle,
         GleuOracle,
         Rouge2Oracle,
+        SpanOracle,
     )
 }
 
@@ -90,6 +94,7 @@ __all__ = [
     "Rouge1Oracle",
     "Rouge2Oracle",
     "RougeLOracle",
+    "SpanOracle",
     "StateCosts",
     "get_oracle",
     "list_oracles",

@@ -102,7 +102,8 @@ class OracleLabels:
     State t of row b is the prefix ``prefixes[b, :t]``, t = 0..T.
 
     Attributes:
-        ref_tokens: LongTensor[B, M], the references with padding set to -1.
+        ref_tokens: LongTensor[B, M], the references with padding set to -1 (the span oracle
+            lists every tag instead, see ``Oracle._cost_tokens``).
         ref_costs: FloatTensor[B, T+1, M], Q*(s_t, y*_k). It is a function of the token only,
             so repeated reference tokens hold equal values; padding positions hold +inf.
         other_cost: FloatTensor[B, T+1], Q* of any token neither EOS nor in the reference.
@@ -541,20 +542,23 @@ class Oracle(ABC):
         batch = self._label_batch(prefixes, prefix_lengths, references, reference_lengths)
         if batch.batch_size == 0:  # nothing to label; spares every _label the corner case
             shape = (0, batch.steps + 1)
-            ref_costs = torch.zeros(*shape, batch.width, dtype=COST_DTYPE, device=batch.device)
+            width = self._cost_tokens(batch).shape[1]
+            ref_costs = torch.zeros(*shape, width, dtype=COST_DTYPE, device=batch.device)
             other_cost = eos_cost = torch.zeros(shape, dtype=COST_DTYPE, device=batch.device)
         else:
             ref_costs, other_cost, eos_cost = self._label(batch)
+        cost_tokens = self._cost_tokens(batch)
         invalid = ~batch.valid
         # Fill in place and only where needed: each fill is a pass over [B, T+1, M] on the
         # hot path (every _label returns a fresh tensor, so in place is safe).
         ref_costs = ref_costs.to(COST_DTYPE)
         if not bool(batch.valid.all()):
             ref_costs.masked_fill_(invalid.unsqueeze(-1), 0.0)
-        if not bool(batch.ref_mask.all()):
-            ref_costs.masked_fill_(~batch.ref_mask.unsqueeze(1), math.inf)
+        listed = cost_tokens >= 0
+        if not bool(listed.all()):
+            ref_costs.masked_fill_(~listed.unsqueeze(1), math.inf)
         return OracleLabels(
-            ref_tokens=batch.refs,
+            ref_tokens=cost_tokens,
             ref_costs=ref_costs,
             other_cost=other_cost.to(COST_DTYPE).masked_fill(invalid, 0.0),
             eos_cost=eos_cost.to(COST_DTYPE).masked_fill(invalid, 0.0),
@@ -586,14 +590,15 @@ class Oracle(ABC):
         ref_costs = labels.ref_costs[rows, prefix_lengths].tolist()
         other = labels.other_cost[rows, prefix_lengths].tolist()
         eos = labels.eos_cost[rows, prefix_lengths].tolist()
+        listed = labels.ref_tokens.tolist()
         return [
             StateCosts(
-                ref=dict(zip(ref, costs[: len(ref)], strict=True)),
+                ref={tok: c for tok, c in zip(tokens, costs, strict=True) if tok >= 0},
                 other=other[b],
                 eos=eos[b],
                 eos_id=self.eos_id,
             )
-            for b, (ref, costs) in enumerate(zip(ref_rows, ref_costs, strict=True))
+            for b, (tokens, costs) in enumerate(zip(listed, ref_costs, strict=True))
         ]
 
     def optimal_actions_batch(
@@ -629,6 +634,15 @@ class Oracle(ABC):
 
     def _python_states(self, prefix: list[int], reference: list[int]) -> list[StateCosts]:
         return [self._state_costs(prefix[:t], reference) for t in range(len(prefix) + 1)]
+
+    def _cost_tokens(self, batch: LabelBatch) -> torch.Tensor:
+        """LongTensor[B, M]: the tokens whose Q* ``_label`` returns one by one (-1 padding).
+
+        The reference's tokens for every oracle whose loss is invariant under renaming the
+        tokens outside the reference; an oracle for which it is not (the span oracle: two
+        tags outside the reference can differ in cost) lists the tokens it distinguishes.
+        """
+        return batch.refs
 
     @abstractmethod
     def _label(self, batch: LabelBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

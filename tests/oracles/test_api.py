@@ -11,12 +11,15 @@ from seqil.errors import SeqilError, UnknownNameError
 from seqil.oracles import Oracle, OracleLabels, get_oracle, list_oracles
 
 ALL = ["bleu", "edit_distance", "gleu", "hamming", "kendall_tau", "rouge_1", "rouge_2", "rouge_l"]
+# Oracles that need options to exist (their tests are in their own files).
+WITH_OPTIONS = {"span": {"tags": {2: "O", 3: "B-x", 4: "I-x"}}}
+REGISTERED = sorted([*ALL, *WITH_OPTIONS])
 
 
 def test_registry() -> None:
-    assert list_oracles() == ALL
-    for name in ALL:
-        oracle = get_oracle(name, 1)
+    assert list_oracles() == REGISTERED
+    for name in REGISTERED:
+        oracle = get_oracle(name, 1, **WITH_OPTIONS.get(name, {}))
         assert isinstance(oracle, Oracle)
         assert oracle.name == name
         assert oracle.eos_id == 1
@@ -27,9 +30,9 @@ def test_unknown_name_lists_known_names() -> None:
     with pytest.raises(UnknownNameError) as info:
         get_oracle("nope", 1)
     assert info.value.kind == "oracle"
-    assert info.value.known == ALL
+    assert info.value.known == REGISTERED
     message = str(info.value)
-    assert "nope" in message and all(name in message for name in ALL)
+    assert "nope" in message and all(name in message for name in REGISTERED)
 
 
 @pytest.mark.parametrize(
@@ -54,9 +57,9 @@ def test_bad_eos_id(eos_id: object) -> None:
         get_oracle("hamming", eos_id)  # type: ignore[arg-type]
 
 
-@pytest.mark.parametrize("name", ALL)
+@pytest.mark.parametrize("name", REGISTERED)
 def test_per_example_input_errors(name: str) -> None:
-    oracle = get_oracle(name, 1)
+    oracle = get_oracle(name, 1, **WITH_OPTIONS.get(name, {}))
     with pytest.raises(SeqilError, match="prefix contains EOS"):
         oracle.cost_to_go([2, 1], [2, 3], [2])
     with pytest.raises(SeqilError, match="prefix contains EOS"):

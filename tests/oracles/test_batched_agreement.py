@@ -17,8 +17,13 @@ references = st.lists(st.integers(1, 4), max_size=7)
 prefixes = st.lists(st.integers(1, 6), max_size=9)
 
 
+# The span oracle needs its tag set and lists every tag, not the reference, as its cost
+# tokens; tests/oracles/test_span.py checks its two paths the same way.
+PLAIN = [name for name in list_oracles() if name != "span"]
+
+
 def _oracles() -> list[tuple[str, dict]]:
-    configs: list[tuple[str, dict]] = [(name, {}) for name in list_oracles()]
+    configs: list[tuple[str, dict]] = [(name, {}) for name in PLAIN]
     configs += [("rouge_l", {"beta": 1.7}), ("rouge_1", {"variant": "recall"})]
     return configs
 
@@ -95,7 +100,7 @@ def test_batch_wrappers_match_per_example(name: str, options: dict, rows: list) 
         assert costs[0] == pytest.approx(oracle.loss(prefix, reference), abs=ATOL)  # EOS
 
 
-@pytest.mark.parametrize("name", list_oracles())
+@pytest.mark.parametrize("name", PLAIN)
 def test_label_on_empty_shapes(name: str) -> None:
     """B = 0, T = 0 and M = 0 all work."""
     oracle = get_oracle(name, 1)
@@ -120,7 +125,7 @@ def test_label_on_empty_shapes(name: str) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", list_oracles())
+@pytest.mark.parametrize("name", PLAIN)
 def test_label_matches_label_python_long(name: str) -> None:
     """A larger random batch (slow tier): lengths up to 40, vocabulary of 12."""
     generator = torch.Generator().manual_seed(0)
