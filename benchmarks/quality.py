@@ -44,7 +44,14 @@ ALGOS = ("bc", "dagger", "scheduled_sampling", "aggrevate")
 PRIMARY = {"descramble": "token_kendall_tau", "ner": "span_f1", "summarize": "rougeL"}
 SHOWN = {
     "descramble": ("token_kendall_tau", "kendall_tau", "bleu", "exact_match", "oracle_loss"),
-    "ner": ("span_f1", "token_accuracy", "exact_match", "oracle_loss"),
+    "ner": (
+        "span_f1",
+        "span_precision",
+        "span_recall",
+        "token_accuracy",
+        "exact_match",
+        "oracle_loss",
+    ),
     "summarize": ("rouge1", "rouge2", "rougeL", "oracle_loss"),
 }
 ERRORS = ("tf_error", "fr_error", "error_gap")

@@ -278,11 +278,11 @@ def rollout_costs(
 
 def train(config: AggreVaTeConfig) -> dict[str, Any]:
     """Run AggreVaTe (exact Q*) or LOLS (roll-out estimates); return the dev metrics."""
-    from seqil.oracles import get_oracle
+    from seqil.oracles import is_exact
     from seqil.tasks import get_task
 
-    oracle_name = get_task(config.task).oracle_name
-    exact = get_oracle(oracle_name, eos_id=1).exact
+    oracle_name = get_task(config.task, **config.task_kwargs()).oracle_name
+    exact = is_exact(oracle_name)
     mode = config.cost_estimate
     if mode == "auto":
         mode = "exact" if exact else "rollout"

@@ -106,9 +106,11 @@ def collect(
             columns["decoder_input_ids"].append(decoder_inputs[i, :n].tolist())
             columns["labels"].append(targets[i, :n].tolist())
             if with_costs:
-                m = int(ref_lengths[i])
-                columns["cost_ref_tokens"].append(references[i, :m].tolist())
-                columns["cost_ref"].append(labels.ref_costs[i, :n, :m].reshape(-1).tolist())
+                # The oracle's cost tokens: the reference's for most, every tag for span.
+                listed = labels.ref_tokens[i] >= 0
+                columns["cost_ref_tokens"].append(labels.ref_tokens[i, listed].tolist())
+                costs = labels.ref_costs[i, :n][:, listed]
+                columns["cost_ref"].append(costs.reshape(-1).tolist())
                 columns["cost_other"].append(labels.other_cost[i, :n].tolist())
                 columns["cost_eos"].append(labels.eos_cost[i, :n].tolist())
     # Back to dataset order, so a round's rows line up with its inputs.

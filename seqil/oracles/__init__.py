@@ -1,4 +1,5 @@
-"""Expert oracles (docs/design.md §3): ``get_oracle(name, eos_id, **options)``, ``list_oracles()``.
+"""Expert oracles (docs/design.md §3): ``get_oracle(name, eos_id, **options)``, ``list_oracles()``,
+``is_exact(name)``.
 
 Every oracle works on lists / tensors of token ids and offers the per-example API
 (``loss``, ``cost_to_go``, ``optimal_actions``, ``other_is_optimal``, ``state_costs``,
@@ -57,6 +58,14 @@ def list_oracles() -> list[str]:
     return sorted(_ORACLES)
 
 
+def is_exact(name: str) -> bool:
+    """Whether the oracle called ``name`` is exact (without building it: some need options)."""
+    try:
+        return _ORACLES[name].exact
+    except (KeyError, TypeError):
+        raise UnknownNameError("oracle", str(name), _ORACLES) from None
+
+
 def get_oracle(name: str, eos_id: int, **options: Any) -> Oracle:
     """Build the oracle called ``name``.
 
@@ -97,5 +106,6 @@ __all__ = [
     "SpanOracle",
     "StateCosts",
     "get_oracle",
+    "is_exact",
     "list_oracles",
 ]

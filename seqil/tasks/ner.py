@@ -2,8 +2,10 @@
 
 - source: the sentence's words joined by spaces; target: their IOB2 tags joined by spaces;
   references: ``[target]``; extra columns ``words`` and ``tags`` (lists).
-- Oracle: Hamming loss (exact; DAgger and AggreVaTe coincide). Metrics: ``span_f1``,
-  ``token_accuracy``, ``exact_match``.
+- Oracle (option ``oracle``): ``hamming`` (default; exact; DAgger and AggreVaTe coincide)
+  or ``span`` (exact; FP + FN over entity spans, the loss ``span_f1`` scores). Metrics:
+  ``span_f1``, ``token_accuracy``, ``exact_match``.
+- Option ``iob2_constraints``: ``I-X`` only after ``B-X`` / ``I-X`` in the action mask.
 - Tokenizer: word-level, and every tag of :attr:`NERTask.label_names` is exactly one id, so a
   correct output is exactly one action per source word; the action mask allows the tags while
   the prefix is shorter than the source and only EOS once it has one tag per word.
@@ -34,6 +36,7 @@ if TYPE_CHECKING:
     import torch
 
 TAG_SCHEMES = ("iob2", "iob1", "bioes", "auto")
+NER_ORACLES = ("hamming", "span")
 _PREFIXES = {"iob1": ("B", "I"), "iob2": ("B", "I"), "bioes": ("B", "I", "E", "S")}
 # BIOES -> IOB2 prefix map: a single-token chunk begins, an end continues.
 _BIOES_TO_IOB2 = {"B": "B", "I": "I", "E": "I", "S": "B"}
@@ -81,6 +84,22 @@ class NEROptions(TaskOptions):
     tags_field: str = field(
         default="ner_tags", metadata={"help": "hub data: the column holding each word's tag"}
     )
+    oracle: str = field(
+        default="hamming",
+        metadata={
+            "help": "the expert: hamming (wrong tags + length difference; per-tag agreement) "
+            "or span (FP + FN over exact entity spans, read as the span_f1 metric reads "
+            "them: the loss the task is scored by; docs/design.md §3.11)"
+        },
+    )
+    iob2_constraints: bool = field(
+        default=False,
+        metadata={
+            "help": "allow I-X only after B-X or I-X (valid IOB2 transitions), in roll-ins, "
+            "evaluation and beam search; off: every tag anywhere, an I-X after O starts an "
+            "entity (the lenient reading of span_f1)"
+        },
+    )
     synthetic_sizes: tuple[int, int, int] = field(
         default=(400, 100, 100),
         metadata={"help": "sentences in the synthetic default train / validation / test splits"},
@@ -99,6 +118,12 @@ class NEROptions(TaskOptions):
                 if parse_tag(label, ("B", "I")) is None:
                     raise SeqilError(f"label_names: {label!r} is not an IOB2 tag (O, B-x, I-x)")
             self.label_names = tuple(labels)
+        if self.oracle not in NER_ORACLES:
+            raise SeqilError(f"oracle must be one of {', '.join(NER_ORACLES)}, got {self.oracle!r}")
+        if not isinstance(self.iob2_constraints, bool):
+            raise SeqilError(
+                f"iob2_constraints must be true or false, got {self.iob2_constraints!r}"
+            )
         sizes = tuple(self.synthetic_sizes)
         if len(sizes) != 3 or any(not isinstance(n, int) or n < 1 for n in sizes):
             raise SeqilError(f"synthetic_sizes must be three positive ints, got {sizes!r}")
@@ -204,7 +229,6 @@ class NERTask(Task):
     """Named-entity tagging; see the module docstring."""
 
     name = "ner"
-    oracle_name = "hamming"
     # Per-sentence TP − ½(FP + FN): moves with corpus span F1 (sentence F1 pays all-O).
     default_reward = "span_margin"
     metric_names = ("span_f1", "token_accuracy", "exact_match")
@@ -219,6 +243,22 @@ class NERTask(Task):
         # A given label set keeps its order (it may mirror a model's id2label); a derived one
         # is sorted so that it does not depend on the order the data came in.
         self._labels: list[str] = list(labels) if labels is not None else []
+
+    @property
+    def oracle_name(self) -> str:  # type: ignore[override]
+        """``hamming`` or ``span``: the ``oracle`` option."""
+        return self.options.oracle
+
+    def oracle(self, tokenizer: Any = None) -> Any:
+        """The expert the ``oracle`` option names; the span oracle knows every tag's id."""
+        from seqil.oracles import get_oracle
+
+        tokenizer = self._tok(tokenizer)
+        eos = int(tokenizer.eos_token_id)
+        if self.options.oracle == "hamming":
+            return get_oracle("hamming", eos_id=eos)
+        tags = dict(zip(self.tag_ids(tokenizer), self._labels, strict=True))
+        return get_oracle("span", eos_id=eos, tags=tags)
 
     @property
     def label_names(self) -> list[str]:
@@ -440,7 +480,59 @@ class NERTask(Task):
         words = ((input_ids != pad) & (input_ids != eos)).sum(dim=1)
         complete = length >= words
         allowed = tags.expand(input_ids.shape[0], vocab).clone()
+        if self.options.iob2_constraints:
+            inside, kinds = self._iob2_rows(tokenizer, vocab, input_ids.device)
+            allowed &= self._iob2_ok(prefix, inside, kinds, kinds, tokenizer)
         return allowed, complete, complete
+
+    def _iob2_rows(self, tokenizer: Any, size: int, device: Any) -> tuple[Any, Any]:
+        """(is an I- tag, entity type index or -1) per token id ``< size``; built once."""
+        import torch
+
+        def build(want_inside: bool) -> torch.Tensor:
+            row = torch.full((size,), -1, dtype=torch.long)
+            types = sorted({label[2:] for label in self._labels if label != "O"})
+            for token, label in zip(self.tag_ids(tokenizer), self._labels, strict=True):
+                if label == "O":
+                    continue
+                if want_inside:
+                    row[token] = int(label.startswith("I-"))
+                else:
+                    row[token] = types.index(label[2:])
+            return row
+
+        inside = self._cached_row(
+            self._tags_key("ner-inside"), tokenizer, size, device, lambda: build(True) > 0
+        )
+        kinds = self._cached_row(
+            self._tags_key("ner-types"), tokenizer, size, device, lambda: build(False)
+        )
+        return inside, kinds
+
+    @staticmethod
+    def _iob2_ok(
+        prefix: torch.Tensor, inside: torch.Tensor, types: torch.Tensor,
+        action_types: torch.Tensor, tokenizer: Any,
+    ) -> torch.Tensor:  # fmt: skip
+        """[B, W] bool: the action is not an I- tag, or it continues the prefix's last tag's
+        entity type. ``inside`` / ``action_types`` are per action ([W] or [B, W]); ``types``
+        is indexed by token id (the previous tag)."""
+        import torch
+
+        pad, eos = tokenizer.pad_token_id, tokenizer.eos_token_id
+        content = (prefix != pad) & (prefix != eos)
+        # The last content token (pad may lead or trail the prefix; EOS finishes the row).
+        position = torch.arange(1, prefix.shape[1] + 1, device=prefix.device)
+        last = (
+            (content.long() * position).amax(1, keepdim=True) - 1
+            if prefix.shape[1]
+            else (torch.full((prefix.shape[0], 1), -1, dtype=torch.long, device=prefix.device))
+        )
+        previous = prefix.gather(1, last.clamp(min=0)) if prefix.shape[1] else last
+        known = (last >= 0) & (previous < types.shape[0]) & (previous >= 0)
+        previous_type = torch.where(known, types[previous.clamp(0, types.shape[0] - 1)], -1)
+        continues = (previous_type >= 0) & (action_types == previous_type)
+        return ~inside | continues
 
     def action_candidates(
         self, input_ids: torch.Tensor, tokenizer: Any = None
@@ -482,6 +574,12 @@ class NERTask(Task):
         words = ((input_ids != pad) & (input_ids != eos)).sum(dim=1)
         complete = length >= words
         allowed = (candidates[:, :, None] == tags).any(-1)
+        if self.options.iob2_constraints:
+            # Rows over the tokenizer plus a spare id: candidates are tags, EOS and pad.
+            size = len(tokenizer) + 1
+            inside, kinds = self._iob2_rows(tokenizer, size, candidates.device)
+            index = candidates.clamp(0, size - 1)
+            allowed &= self._iob2_ok(prefix, inside[index], kinds, kinds[index], tokenizer)
         return allowed, complete, complete
 
 

@@ -10,6 +10,7 @@ from seqil.tasks import get_task
 
 CASES = {
     "ner": dict(max_source_length=8, max_target_length=8),
+    "ner-iob2": dict(max_source_length=8, max_target_length=8, iob2_constraints=True),
     "descramble": dict(max_source_length=8, max_target_length=10),
     "descramble-open": dict(max_source_length=8, max_target_length=10, bag_constrained=False),
     "summarize": dict(max_source_length=24, max_target_length=8),
@@ -59,6 +60,6 @@ def test_candidate_mask_equals_the_full_mask(setting) -> None:
         full = task.action_mask(sources, prefix, tok)
         fast = task.candidate_mask(sources, prefix, candidates, tok)
         assert torch.equal(fast, full.gather(1, candidates)), (name, width)
-        if name in ("ner", "descramble"):
+        if name in ("ner", "ner-iob2", "descramble"):
             # Every allowed action is a candidate: the candidate head loses nothing.
             assert torch.equal(fast.sum(1), full.sum(1)), (name, width)

@@ -277,6 +277,131 @@ def test_mask_allows_the_oracle_and_metrics_work(trained) -> None:
     assert scores["exact_match"] == 1.0
 
 
+# ---------------------------------------------------------------------------- span oracle, IOB2
+def _valid_iob2(tags: list[str]) -> bool:
+    previous = "O"
+    for tag in tags:
+        if tag.startswith("I-") and (previous == "O" or previous[2:] != tag[2:]):
+            return False
+        previous = tag
+    return True
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [
+        ({"oracle": "f1"}, "oracle must be one of hamming, span"),
+        ({"iob2_constraints": "yes"}, "iob2_constraints must be true or false"),
+    ],
+)
+def test_bad_oracle_options(options: dict, match: str) -> None:
+    with pytest.raises(SeqilError, match=match):
+        get_task("ner", **options)
+
+
+def test_span_oracle_option(trained) -> None:
+    """``oracle: span`` builds the span oracle over the task's tag ids; following its
+    expert from any allowed prefix reaches the cost it promised, and from the empty prefix
+    it reproduces the references."""
+    from seqil.oracles import SpanOracle
+
+    base, train, tok = trained
+    task = get_task("ner", max_source_length=8, max_target_length=8, oracle="span")
+    task.load(split="train")
+    assert task.oracle_name == "span" and base.oracle_name == "hamming"
+    oracle = task.oracle(tok)
+    assert isinstance(oracle, SpanOracle)
+    assert {tok.convert_ids_to_tokens(i) for i in oracle.tag_ids} == set(task.label_names)
+    encoded = task.encode(train.select(range(30)), tok)
+    generator = torch.Generator().manual_seed(0)
+    tags = task.tag_ids(tok)
+    for row in encoded:
+        reference = row["labels"][:-1]
+        start = torch.randint(0, len(tags), (len(reference) // 2,), generator=generator)
+        for prefix in ([], [tags[i] for i in start.tolist()]):
+            promised = oracle.state_costs(prefix, reference).min_cost()
+            rolled = list(prefix)
+            while True:
+                labels = oracle.label(
+                    torch.tensor([rolled], dtype=torch.long), torch.tensor([len(rolled)]),
+                    torch.tensor([reference]), torch.tensor([len(reference)]),
+                )  # fmt: skip
+                action = int(labels.targets()[0, len(rolled)])
+                assert action in oracle.optimal_actions(rolled, reference)
+                if action == tok.eos_token_id:
+                    break
+                rolled.append(action)
+            assert oracle.loss(rolled, reference) == promised
+            if not prefix:
+                assert rolled == reference
+
+
+def test_iob2_constraints_mask(trained) -> None:
+    _, train, tok = trained
+    task = get_task("ner", max_source_length=8, max_target_length=8, iob2_constraints=True)
+    task.load(split="train")
+    plain = get_task("ner", max_source_length=8, max_target_length=8)
+    plain.load(split="train")
+    ids = dict(zip(task.label_names, task.tag_ids(tok), strict=True))
+    word, eos, pad = tok.convert_tokens_to_ids("lol"), tok.eos_token_id, tok.pad_token_id
+    sources = torch.tensor([[word] * 5 + [eos]] * 4)
+    # Empty / after O / after B-person / after I-person, with padding leading or trailing.
+    prefixes = torch.tensor(
+        [
+            [pad, pad, pad],
+            [ids["B-person"], ids["O"], pad],
+            [pad, ids["O"], ids["B-person"]],
+            [ids["B-person"], ids["I-person"], pad],
+        ]
+    )
+    mask = task.action_mask(sources, prefixes, tok)
+    loose = plain.action_mask(sources, prefixes, tok)
+    assert not (mask & ~loose).any()
+    for row, expect in enumerate([None, None, "person", "person"]):
+        for label, i in ids.items():
+            allowed = not label.startswith("I-") or label[2:] == expect
+            assert bool(mask[row, i]) == allowed, (row, label)
+    candidates = task.action_candidates(sources, tok)
+    assert torch.equal(
+        task.candidate_mask(sources, prefixes, candidates, tok), mask.gather(1, candidates)
+    )
+
+
+@pytest.mark.parametrize("beams", [1, 3])
+def test_iob2_constraints_hold_in_greedy_and_beam_decoding(beams: int) -> None:
+    """A random tiny model emits invalid IOB2 without the option and never with it."""
+    from seqil.evaluation.policies import ModelPolicy
+    from seqil.mdp.actions import TaskActions
+    from seqil.mdp.batching import pad_batch
+    from seqil.models import build_default_model
+
+    invalid = {}
+    for constrained in (False, True):
+        task = get_task(
+            "ner", max_source_length=12, max_target_length=12, iob2_constraints=constrained
+        )
+        train = task.load(split="train").select(range(60))
+        tok = task.build_tokenizer(train)
+        encoded = task.encode(train, tok)
+        torch.manual_seed(0)
+        model = build_default_model(len(tok), pad_id=tok.pad_token_id, eos_id=tok.eos_token_id)
+        policy = ModelPolicy(model.eval(), tok.pad_token_id)
+        sources = pad_batch(encoded["input_ids"], tok.pad_token_id)
+        options = dict(
+            actions=TaskActions(task, tok, len(tok)), max_length=12,
+            eos_id=tok.eos_token_id, pad_id=tok.pad_token_id,
+        )  # fmt: skip
+        attention = (sources != tok.pad_token_id).long()
+        if beams == 1:
+            outputs = policy.greedy(sources, attention, **options)
+        else:
+            outputs = policy.beam(sources, attention, num_beams=beams, **options)
+        decoded = [task.decode(out, tok).split() for out in outputs]
+        assert all(len(d) == min(len(w), 11) for d, w in zip(decoded, train["words"], strict=True))
+        invalid[constrained] = sum(not _valid_iob2(d) for d in decoded)
+    assert invalid[False] > 0 and invalid[True] == 0
+
+
 def test_script_data_sets_fall_back_to_the_parquet_export(monkeypatch: pytest.MonkeyPatch) -> None:
     calls = []
 
