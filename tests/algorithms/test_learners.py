@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from seqeval.metrics.sequence_labeling import get_entities
 
 from seqil.algorithms import get_algorithm
 from seqil.algorithms.config import parse_config
@@ -412,3 +413,55 @@ def test_push_to_hub_uploads_the_run_with_its_card(tmp_path: Path, monkeypatch) 
     assert {"README.md", "metrics.json", "model.safetensors", "config.seqil.json"} <= set(
         calls["files"]
     )
+
+
+def test_span_oracle_drives_aggrevate_and_evaluate(tmp_path: Path) -> None:
+    """``oracle: span`` (with IOB2 constraints) reaches the learner's labels and cost tables,
+    the run's manifest and ``seqil evaluate``'s oracle loss."""
+    from datasets import load_from_disk
+
+    from seqil.evaluation import run_evaluation
+    from seqil.oracles import SpanOracle, get_oracle
+
+    options = '{"oracle": "span", "iob2_constraints": true}'
+    out = tmp_path / "run"
+    config = _config(
+        "aggrevate", "ner", out, "--max-train-examples", "64", "--num-train-epochs", "2",
+        "--task-options", options,
+    )  # fmt: skip
+    _, train = get_algorithm("aggrevate")
+    train(config)
+    prepared = prepare(config)
+    oracle, eos, pad = prepared.oracle, prepared.eos_id, prepared.pad_id
+    assert isinstance(oracle, SpanOracle)
+    hamming = get_oracle("hamming", eos)
+    manifest = json.loads((out / "rounds" / "manifest.json").read_text())
+    assert manifest["oracle"] == "span"
+    by_source = {tuple(r["input_ids"]): r["labels"] for r in prepared.train}
+    checked = differ = 0
+    for round_index in range(config.rounds):
+        data = load_from_disk(str(out / "rounds" / f"round-{round_index:03d}" / "data"))
+        for row in data:
+            reference = strip_reference(by_source[tuple(row["input_ids"])], eos, pad)
+            rollin = row["decoder_input_ids"][1:]
+            assert row["cost_ref_tokens"] == oracle.tag_ids  # every tag, not the reference
+            width = len(row["cost_ref_tokens"])
+            for t, label in enumerate(row["labels"]):
+                costs = oracle.state_costs(rollin[:t], reference)
+                assert label in costs.optimal_actions()
+                table = row["cost_ref"][t * width : (t + 1) * width]
+                assert table == [costs.cost(tag) for tag in oracle.tag_ids]
+                differ += label not in hamming.optimal_actions(rollin[:t], reference)
+                checked += 1
+    assert checked > 100 and differ > 0  # wrong prefixes where the experts disagree
+    report = run_evaluation(str(out), split="validation", max_examples=20, progress=False)
+    assert report["task_options"] == {"oracle": "span", "iob2_constraints": True}
+    # The run's own dev decode is scored by the span loss (checked against seqeval), and
+    # seqil evaluate, reading the saved task options, scores the same outputs the same way.
+    records = [json.loads(line) for line in (out / "predictions.jsonl").read_text().splitlines()]
+    for record in records:
+        predicted = set(get_entities(record["prediction"].split()))
+        gold = set(get_entities(record["references"][0].split()))
+        assert record["oracle_loss"] == len(predicted ^ gold)
+    first = [r["oracle_loss"] for r in records[:20]]
+    assert report["metrics"]["greedy"]["oracle_loss"] == pytest.approx(sum(first) / 20)
