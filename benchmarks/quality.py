@@ -207,8 +207,9 @@ def _run_task(run: Path):
 def trivial_baselines(task_name: str, run: Path, seed: int = 0) -> dict[str, float]:
     """The primary test metric of policies that learn nothing, on the runs' own test split:
     NER: every token ``O`` (the majority tag); descrambling: a uniformly random order of the
-    bag and the source order copied; summarisation: the source's first k words (lead-k, k =
-    the mean reference length of the training split, so the test split chooses nothing)."""
+    bag and the source order copied; summarisation: a random extract of k source words in
+    order, and beside it the first k words (lead-k), k = the mean reference length of the
+    training split, so the test split chooses nothing."""
     task, tokenizer, encoded, raw, source = _run_task(run)
     if task_name == "ner":
         records = [
@@ -233,12 +234,21 @@ def trivial_baselines(task_name: str, run: Path, seed: int = 0) -> dict[str, flo
 
         train_refs = task.load(source, split="train")["references"]
         k = round(float(np.mean([len(r[0].split()) for r in train_refs])))
+        from seqil.study.baselines import random_extract
+
         metric = get_metric(PRIMARY["summarize"])
-        scores = [
-            metric.score(" ".join(src.split()[:k]), list(refs))
-            for src, refs in zip(raw["source"], raw["references"], strict=True)
+        words = [src.split() for src in raw["source"]]
+        extracts = random_extract(words, k, seed=seed)
+        pairs = zip(words, extracts, raw["references"], strict=True)
+        lead = [metric.score(" ".join(w[:k]), list(r)) for w, _, r in pairs]
+        drawn = [
+            metric.score(" ".join(e), list(r))
+            for e, r in zip(extracts, raw["references"], strict=True)
         ]
-        return {f"lead-{k} (first {k} source words)": float(np.mean(scores))}
+        # The random extract is the floor (DEVELOPERS.md → Studies); lead-k the reference.
+        return {f"random extract ({k} source words in order)": float(np.mean(drawn)),
+                f"lead-{k} (first {k} source words; a reference, not the floor)":
+                    float(np.mean(lead))}  # fmt: skip
     return {}
 
 

@@ -143,6 +143,12 @@ def to_markdown(report: dict[str, Any]) -> str:
         f"Task `{report.get('task')}`, split `{report.get('split')}`, "
         f"{report['examples']} examples"
         + (f", teacher `{report['teacher']}`" if report.get("teacher") else "")
+        + (
+            # The oracle and mask options decide what the TF / FR errors count.
+            ", task options " + ", ".join(f"`{k}={v}`" for k, v in sorted(options.items()))
+            if (options := report.get("task_options"))
+            else ""
+        )
         + ".",
         "",
         "| figure | value |",

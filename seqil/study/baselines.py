@@ -7,7 +7,9 @@ order of the bag, random words), 1 = **the oracle** (the expert's output, which 
 task is the encoded reference, scored by the task's own metrics against the raw
 references — so words lost to ``<unk>`` or truncation count against it, as they do against
 every policy). Beside them a task's **trivial policy** (all-``O`` tagging, the source order
-copied, the source's first k words) is measured for the "has BC learnt the task?" check.
+copied, a random extract of k source words in order, k the mean training summary length) is
+measured for the "has BC learnt the task?" check, and for summarisation lead-k (the first k
+source words) as the **reference policy** a user compares with, printed but not a gate.
 
 All are measured on the study's test split with the tokenizer of one finished cell of the
 task (every cell of a task trains the same tokenizer on the same data; the report flags a
@@ -31,7 +33,7 @@ from seqil.study.config import StudyConfig
 
 ANCHORS_FILE = "anchors.json"
 ANCHORS_FORMAT = "seqil.study_anchors"
-ANCHORS_VERSION = 1
+ANCHORS_VERSION = 2  # 2: summarisation's trivial policy is the random extract
 
 
 def anchor_key(task: str, fraction: float, shares_in_paths: bool) -> str:
@@ -156,7 +158,8 @@ def measure_anchors(
     oracle's and the task's trivial policy's on a run's test split.
 
     Returns ``{"examples", "random": {metric: value}, "random_seeds": [...], "oracle": {...},
-    "trivial": {"name", "metrics"} or None}``.
+    "trivial": {"name", "metrics"} or None, "reference": the same or None}`` — the trivial
+    policy is BC's floor, the reference policy (lead-k for summaries) is printed beside it.
     """
     import datasets
     import torch
@@ -189,18 +192,19 @@ def measure_anchors(
         if all(isinstance(m.get(key), (int, float)) for m in per_seed)
     }
     oracle = score_outputs(task, tokenizer, raw, references, references)
-    trivial = None
-    make = TRIVIAL.get(task.name)
-    if make is not None:
-        made = make(loaded, references, sources)
+    policies: dict[str, dict[str, Any] | None] = {}
+    for kind, table in (("trivial", TRIVIAL), ("reference", REFERENCES)):
+        policies[kind] = None
+        make = table.get(task.name)
+        made = make(loaded, references, sources) if make is not None else None
         if made is not None:
             name, outputs = made
-            trivial = {
+            policies[kind] = {
                 "name": name,
                 "metrics": score_outputs(task, tokenizer, raw, outputs, references),
             }
     return {"examples": len(raw), "random": random_mean, "random_seeds": per_seed,
-            "oracle": oracle, "trivial": trivial}  # fmt: skip
+            "oracle": oracle, **policies}  # fmt: skip
 
 
 def score_outputs(
@@ -238,21 +242,47 @@ def _copy_source(loaded: dict[str, Any], references: list, sources: list) -> tup
     return "source order copied", [list(s) for s in sources]
 
 
-def _lead(loaded: dict[str, Any], references: list, sources: list) -> tuple[str, list]:
-    """The source's first k tokens, k = the mean word count of the run's training summaries
-    (so the test split chooses nothing)."""
+def summary_length(loaded: dict[str, Any]) -> int:
+    """k = the mean word count of the run's training summaries (the test split chooses
+    nothing)."""
     task, saved = loaded["task"], loaded["saved"]
     train = task.load(loaded["source"], split="train")
     if saved.get("max_train_examples"):
         train = train.select(range(min(int(saved["max_train_examples"]), len(train))))
-    k = max(1, round(float(np.mean([len(refs[0].split()) for refs in train["references"]]))))
+    return max(1, round(float(np.mean([len(refs[0].split()) for refs in train["references"]]))))
+
+
+def random_extract(sources: Sequence[Sequence[int]], k: int, seed: int = 0) -> list[list[int]]:
+    """k tokens of each source drawn uniformly without replacement, kept in source order
+    (all of a source shorter than k): the summariser that has learnt nothing."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for source in sources:
+        keep = np.sort(rng.choice(len(source), size=min(k, len(source)), replace=False))
+        out.append([source[i] for i in keep.tolist()])
+    return out
+
+
+def _random_extract(loaded: dict[str, Any], references: list, sources: list) -> tuple[str, list]:
+    k = summary_length(loaded)
+    return f"random extract ({k} source words in order)", random_extract(sources, k)
+
+
+def _lead(loaded: dict[str, Any], references: list, sources: list) -> tuple[str, list]:
+    """The source's first k tokens: the extractive reference a user compares with."""
+    k = summary_length(loaded)
     return f"lead-{k} (first {k} source words)", [list(s[:k]) for s in sources]
 
 
-#: The trivial policy of each task: (name, token-id outputs) from the loaded split.
+#: The trivial policy of each task, the floor BC must clear: (name, token-id outputs).
 TRIVIAL: dict[str, Callable[[dict[str, Any], list, list], tuple[str, list] | None]] = {
     "ner": _all_o,
     "descramble": _copy_source,
+    "summarize": _random_extract,
+}
+#: Policies printed beside the trivial one as a reference, not as a gate (DEVELOPERS.md →
+#: Studies: lead-k for summarisation).
+REFERENCES: dict[str, Callable[[dict[str, Any], list, list], tuple[str, list] | None]] = {
     "summarize": _lead,
 }
 

@@ -204,11 +204,18 @@ def _condition(
         trivial_score = None
         if trivial and task.metric in trivial["metrics"]:
             trivial_score = float(trivial["metrics"][task.metric])
+        reference = anchor.get("reference")
+        reference_score = None
+        if reference and task.metric in reference["metrics"]:
+            reference_score = float(reference["metrics"][task.metric])
         entry["anchors"] = {
             "random": random_score, "oracle": oracle_score,
             "trivial": None if trivial_score is None else
             {"name": trivial["name"], "score": trivial_score,
              "normalised": normalise(trivial_score, random_score, oracle_score)},
+            "reference": None if reference_score is None else
+            {"name": reference["name"], "score": reference_score,
+             "normalised": normalise(reference_score, random_score, oracle_score)},
             "examples": anchor.get("examples"), "run": anchor.get("run"),
         }  # fmt: skip
         anchor_digest = anchor.get("signature", {}).get("tokenizer_digest")
@@ -442,15 +449,20 @@ def _condition_markdown(
     tasks = [t for t in condition["tasks"] if t["anchors"] is not None]
     if not tasks:
         return [*lines, "No finished cell yet.", ""]
-    lines += ["### Anchors", "", "| task | metric | random policy | trivial policy | oracle | "
-              "examples |", "|---|---|---|---|---|---|"]  # fmt: skip
+    lines += ["### Anchors", "", "| task | metric | random policy | trivial policy (BC's floor) "
+              "| reference policy (not a gate) | oracle | examples |",
+              "|---|---|---|---|---|---|---|"]  # fmt: skip
+
+    def shown(policy: dict[str, Any] | None) -> str:
+        if policy is None:
+            return "—"
+        return (f"{policy['score']:.4g} ({policy['name']}; normalised "
+                f"{policy['normalised']:.3f})")  # fmt: skip
+
     for task in tasks:
         a = task["anchors"]
-        trivial = "—" if a["trivial"] is None else (
-            f"{a['trivial']['score']:.4g} ({a['trivial']['name']}; normalised "
-            f"{a['trivial']['normalised']:.3f})"
-        )  # fmt: skip
-        lines.append(f"| {task['name']} | {task['metric']} | {a['random']:.4g} | {trivial} | "
+        lines.append(f"| {task['name']} | {task['metric']} | {a['random']:.4g} | "
+                     f"{shown(a['trivial'])} | {shown(a.get('reference'))} | "
                      f"{a['oracle']:.4g} | {a['examples']} |")  # fmt: skip
     lines.append("")
 

@@ -54,3 +54,41 @@ def test_ner_corpus_f1_from_per_sentence_counts(quality) -> None:
     scores = quality.per_example_scores("ner", records)
     assert scores.tolist() == [[1, 1, 1], [0, 0, 1], [0, 1, 0]]
     assert quality.corpus_value("ner", scores) == pytest.approx(2 * 1 / (2 + 2))
+
+
+def test_summarisation_floor_is_a_random_extract_beside_lead_k(quality, tmp_path: Path) -> None:
+    """The trivial policies printed for summarisation: the random extract (the floor) and
+    lead-k (the reference), both k = the training summaries' mean length, scored by hand."""
+    import json
+
+    from seqil.metrics import get_metric
+    from seqil.study.baselines import random_extract
+    from seqil.tasks import get_task
+
+    task = get_task("summarize")
+    train = task.load(split="train")
+    tokenizer = task.build_tokenizer(train.select(range(40)))
+    tokenizer.save_pretrained(tmp_path / "tokenizer")
+    config = {"task": "summarize", "data": None, "max_eval_examples": 10}
+    (tmp_path / "config.seqil.json").write_text(json.dumps(config), encoding="utf-8")
+    scores = quality.trivial_baselines("summarize", tmp_path)
+    k = round(float(np.mean([len(r[0].split()) for r in train["references"]])))
+    test = task.load(split="test").select(range(10))
+    metric = get_metric("rougeL")
+    words = [s.split() for s in test["source"]]
+    lead = np.mean(
+        [
+            metric.score(" ".join(w[:k]), list(r))
+            for w, r in zip(words, test["references"], strict=True)
+        ]
+    )
+    drawn = np.mean(
+        [
+            metric.score(" ".join(e), list(r))
+            for e, r in zip(random_extract(words, k), test["references"], strict=True)
+        ]
+    )
+    assert scores == {
+        f"random extract ({k} source words in order)": pytest.approx(drawn),
+        f"lead-{k} (first {k} source words; a reference, not the floor)": pytest.approx(lead),
+    }

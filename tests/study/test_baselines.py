@@ -95,6 +95,30 @@ def test_ner_anchors(tmp_path: Path) -> None:
     assert anchors["random"]["token_accuracy"] < anchors["oracle"]["token_accuracy"]
 
 
+def test_random_extract() -> None:
+    from seqil.study.baselines import random_extract
+
+    sources = [list(range(10, 30)), [5, 6, 7], []]
+    first = random_extract(sources, 6, seed=0)
+    assert first == random_extract(sources, 6, seed=0)  # seeded
+    assert first[1] == [5, 6, 7] and first[2] == []  # short sources whole
+    assert len(first[0]) == 6 and first[0] == sorted(first[0])  # in source order
+    assert set(first[0]) <= set(sources[0]) and first[0] != sources[0][:6]  # not lead-k
+
+
+def test_summarisation_anchors_gate_on_the_random_extract(tmp_path: Path) -> None:
+    """The trivial policy (BC's floor) is a random extract of the mean summary length;
+    lead-k is measured beside it as the reference policy."""
+    run = make_run(tmp_path / "run", "summarize", train_rows=40)
+    anchors = measure_anchors(run, split="test", max_examples=12, seeds=1)
+    assert anchors["trivial"]["name"].startswith("random extract (")
+    assert anchors["reference"]["name"].startswith("lead-")
+    k = int(anchors["reference"]["name"].split("-")[1].split()[0])
+    assert f"({k} source words in order)" in anchors["trivial"]["name"]
+    for policy in ("trivial", "reference"):
+        assert 0.0 < anchors[policy]["metrics"]["rougeL"] < anchors["oracle"]["rougeL"]
+
+
 def test_scoring_outputs_matches_the_evaluation(tmp_path: Path) -> None:
     """The oracle and trivial anchors are scored as the evaluation scores a policy."""
     from seqil.evaluation.evaluate import evaluate_exposure
