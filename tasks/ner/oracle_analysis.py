@@ -135,9 +135,18 @@ def mechanism(runs: Sequence[str], split: str, max_examples: int | None) -> dict
 
 def errors(runs: Sequence[str], split: str, max_examples: int | None) -> dict[str, Any]:
     from seqil.evaluation import run_evaluation
+    from seqil.runs import write_json_atomic
 
     out: dict[str, Any] = {}
     for run in runs:
+        # Kept in the run folder, so a rerun over more runs evaluates only the new ones.
+        cache = Path(run) / "oracle_errors.json"
+        key = {"split": split, "max_examples": max_examples}
+        if cache.is_file():
+            saved = json.loads(cache.read_text(encoding="utf-8"))
+            if saved.get("key") == key:
+                out[run] = saved["errors"]
+                continue
         out[run] = {}
         for oracle in ("hamming", "span"):
             report = run_evaluation(
@@ -146,6 +155,7 @@ def errors(runs: Sequence[str], split: str, max_examples: int | None) -> dict[st
             )  # fmt: skip
             found = report["errors"]
             out[run][oracle] = {k: found[k] for k in ("tf_error", "fr_error", "error_gap")}
+        write_json_atomic(cache, {"key": key, "errors": out[run]})
     return out
 
 
