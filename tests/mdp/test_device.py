@@ -189,11 +189,12 @@ def _task_setup(name: str, **options: Any):
     ("name", "options"),
     [
         ("ner", {"max_target_length": 12}),
+        ("ner", {"max_target_length": 12, "oracle": "span", "iob2_constraints": True}),
         ("descramble", {"max_target_length": 12, "bag_constrained": True}),
         ("descramble", {"max_target_length": 12, "bag_constrained": False}),
         ("summarize", {"max_target_length": 16, "no_repeat_ngram_size": 2}),
     ],
-    ids=["ner-candidates", "descramble-bag", "descramble-open", "summarize-dense"],
+    ids=["ner-candidates", "ner-span-iob2", "descramble-bag", "descramble-open", "summarize-dense"],
 )
 @pytest.mark.parametrize("beta", [0.0, 0.5], ids=["greedy", "mixed"])
 @pytest.mark.parametrize("sample", [False, True], ids=["argmax", "sampled"])
