@@ -13,9 +13,13 @@ is this trainer with other settings. A training step:
 4. one forward pass over the samples: L_rl = −Σ_t A_t log π(y^s_t | x, y^s_<t) / #tokens
    (:func:`policy_gradient_loss`), with π the task-masked policy the samples came from,
    scored in the sampler's state (eval mode: no dropout, gradients kept); MIXER's forced
-   positions get the plain (unmasked) cross-entropy of that pass instead;
+   positions get the plain (unmasked) cross-entropy of that pass instead. One encoder
+   pass, run first in that state, serves this pass and the decodes of 1 and 3 (they read
+   it detached);
 5. L = w_rl · L_rl + w_ml · L_ml (+ β_KL · KL(π ‖ π_ref)): Paulus et al. (2017) use
-   w_rl = γ, w_ml = 1 − γ; Wu et al. (2016) w_ml = α, w_rl = 1; L_ml is teacher forcing.
+   w_rl = γ, w_ml = 1 − γ; Wu et al. (2016) w_ml = α, w_rl = 1; L_ml is teacher forcing,
+   its own pass in training mode (the shared encoder pass ran without dropout, so reusing
+   it would change the ML gradient).
 
 ``bc_steps`` > 0 interleaves that many behaviour-cloning steps after every ``rl_steps`` RL
 steps (BC-regularised RL). With ``kl_coef`` = 0 no reference policy is kept.
@@ -256,6 +260,26 @@ def sampler_mode(model: torch.nn.Module) -> Iterator[None]:
         model.train(was_training)
 
 
+def encode_sources(
+    model: torch.nn.Module, input_ids: torch.Tensor, attention: torch.Tensor
+) -> torch.Tensor:
+    """[B, S, d] the encoder's last hidden states in the sampler's mode, gradients kept: one
+    pass that a step's decodes (``roll_in(encoder_hidden=…)``, detached) and its scoring
+    pass (:func:`source_arguments`) share."""
+    with sampler_mode(model):
+        encoder = model.get_encoder()
+        return encoder(input_ids=input_ids, attention_mask=attention).last_hidden_state
+
+
+def source_arguments(input_ids: torch.Tensor, encoded: torch.Tensor | None) -> dict[str, Any]:
+    """The model's source keyword arguments: the encoder states when given, else the ids."""
+    if encoded is None:
+        return {"input_ids": input_ids}
+    from transformers.modeling_outputs import BaseModelOutput
+
+    return {"encoder_outputs": BaseModelOutput(last_hidden_state=encoded)}
+
+
 def kl_to_reference(
     log_probs: torch.Tensor, ref_log_probs: torch.Tensor, mask: torch.Tensor
 ) -> torch.Tensor:
@@ -289,11 +313,21 @@ class RLObjective:
         prepared: the task, tokenizer, policy and oracle (``prepared.train`` with its raw
             columns when batches carry an ``example_index``).
         rl_config: the RL options.
+        share_encoder: one encoder pass per step serves the decodes and the scoring pass
+            (the default; False: each runs its own, the same values up to float rounding).
     """
 
-    def __init__(self, prepared: Prepared, rl_config: RLConfig | SimpleNamespace) -> None:
+    def __init__(
+        self,
+        prepared: Prepared,
+        rl_config: RLConfig | SimpleNamespace,
+        share_encoder: bool = True,
+    ) -> None:
         self.prepared = prepared
         self.rl = rl_config
+        # False runs the encoder again in every decode and in the scoring pass: the
+        # reference that tests/algorithms/test_rl.py and benchmarks/rl.py compare against.
+        self.share_encoder = share_encoder
         self.rewards = RewardSet(parse_reward_spec(rl_config.reward), oracle=prepared.oracle)
         self.actions = prepared.action_mask()
         self.moving_baseline: float | None = None
@@ -359,6 +393,12 @@ class RLObjective:
             prefixes = [r[:k] for r, k in zip(refs, keep.tolist(), strict=True)]
             forced = pad_batch(prefixes, pad, max(1, int(keep.max()))).to(device)
             forced_lengths = keep.to(device)
+        # One encoder pass over the sources, in the sampler's mode and with gradients, for
+        # the decodes (which read it detached) and the scoring pass of step 4: same sources,
+        # same mode, so a second pass would only repeat the work. The decode now reads the
+        # very states the loss differentiates through (a no-grad pass can differ in the last
+        # bits: SDPA picks another kernel when the position bias needs no gradient).
+        encoded = encode_sources(model, input_ids, attention) if self.share_encoder else None
         greedy_ids = None
         if rl.baseline == "greedy" and forced is None:
             # Self-critical: samples and greedy baselines in one decode of 2B rows.
@@ -367,6 +407,7 @@ class RLObjective:
                 eos_id=eos, pad_id=pad, action_mask=self.actions,
                 sample=torch.arange(2 * batch) < batch, temperature=rl.sample_temperature,
                 generator=self.generator,
+                encoder_hidden=None if encoded is None else encoded.detach().repeat(2, 1, 1),
             )  # fmt: skip
             sample = _rows(both, slice(0, batch))
             greedy = _rows(both, slice(batch, 2 * batch))
@@ -377,6 +418,7 @@ class RLObjective:
                 model, input_ids, attention, max_length=max_length, eos_id=eos, pad_id=pad,
                 action_mask=self.actions, sample=True, temperature=rl.sample_temperature,
                 generator=self.generator, forced=forced, forced_lengths=forced_lengths,
+                encoder_hidden=encoded,
             )  # fmt: skip
         tokens = sample.tokens.to(device)  # [B, T], EOS included, pad after
         content = sample.content_lengths().tolist()
@@ -388,18 +430,21 @@ class RLObjective:
         returns = self._returns(prompts, outputs_ids, columns, total, tokens.shape[1], device)
         rewards = torch.tensor(total, device=device)
         baseline = self._baseline(
-            model, input_ids, attention, prompts, columns, rewards, greedy_ids
+            model, input_ids, attention, prompts, columns, rewards, greedy_ids, encoded
         )
 
         # 4. The policy's (masked) log-probabilities of its own samples, under the state the
         # sampler had: roll_in decodes in eval mode, so the scoring pass runs in eval mode
         # too (no dropout; gradients kept) — with dropout on it would score another policy
-        # and the gradient would be for that one (docs/design.md §4.8).
+        # and the gradient would be for that one (docs/design.md §4.8). The shared encoder
+        # pass already ran in that mode.
         start = torch.full((batch, 1), self._start_id(model), dtype=torch.long, device=device)
         decoder_inputs = torch.cat([start, tokens[:, :-1]], dim=1)
         with sampler_mode(model):
             outputs = model(
-                input_ids=input_ids, attention_mask=attention, decoder_input_ids=decoder_inputs
+                **source_arguments(input_ids, encoded),
+                attention_mask=attention,
+                decoder_input_ids=decoder_inputs,
             )
         allowed = self._allowed(input_ids, tokens)
         picked, log_probs = masked_log_probs(outputs.logits, tokens, allowed)
@@ -412,7 +457,8 @@ class RLObjective:
             rl_positions = live & (positions >= forced_lengths[:, None])
             ml_positions = live & ~rl_positions
             # MIXER's XENT part is teacher forcing on the forced reference prefix, trained
-            # as ``bc`` trains it (dropout on): its own pass over the same decoder inputs.
+            # as ``bc`` trains it (dropout on): its own pass over the same decoder inputs,
+            # encoder included (the shared one ran without dropout).
             ml_logits = outputs.logits
             if model.training and bool(ml_positions.any()):
                 ml_logits = model(
@@ -500,10 +546,10 @@ class RLObjective:
         return returns
 
     def _baseline(
-        self, model, input_ids, attention, prompts, columns, rewards, greedy_ids=None
+        self, model, input_ids, attention, prompts, columns, rewards, greedy_ids=None, encoded=None
     ) -> torch.Tensor:
         """[B, 1] the baseline of each row (no gradient); ``greedy_ids``: the greedy decodes
-        when the caller already made them."""
+        when the caller already made them; ``encoded``: the step's shared encoder states."""
         kind = self.rl.baseline
         batch = rewards.shape[0]
         if kind == "none":
@@ -527,6 +573,7 @@ class RLObjective:
             greedy = roll_in(
                 model, input_ids, attention, max_length=prepared.task.max_target_length,
                 eos_id=prepared.eos_id, pad_id=prepared.pad_id, action_mask=self.actions,
+                encoder_hidden=encoded,
             )  # fmt: skip
             content = greedy.content_lengths().tolist()
             ids = [row[:n] for row, n in zip(greedy.tokens.tolist(), content, strict=True)]
@@ -619,10 +666,12 @@ __all__ = [
     "rl_loss_hook",
     "advantages_from",
     "combined_loss",
+    "encode_sources",
     "kl_to_reference",
     "masked_log_probs",
     "mixer_ml_loss",
     "policy_gradient_loss",
     "sampler_mode",
+    "source_arguments",
     "train_rl",
 ]

@@ -5,7 +5,8 @@ Each learner supplies a token-level reward r(s_t, a_t) (a :class:`TokenRewardMod
 on expert pairs and the policy's own pairs); the update is the same for all of them:
 
 1. k samples per source from the policy (masked by the task, eval mode — the decoder that
-   acts at test time), one batched roll-in of B·k rows;
+   acts at test time), one batched roll-in of B·k rows on k copies of one encoder pass over
+   the B sources, which step 4 reuses;
 2. the reward model is updated on the batch's expert pairs (reference prefixes and their
    next tokens) against the samples' pairs, then scores every sampled pair;
 3. reward-to-go G_t = Σ_{t' ≥ t} γ^{t'−t} r_{t'} and a leave-one-out baseline
@@ -40,11 +41,13 @@ from transformers import TrainerCallback
 from seqil.algorithms.config import ImitationConfig
 from seqil.algorithms.features import StateFeatures
 from seqil.algorithms.rl import (
+    encode_sources,
     interleave,
     masked_log_probs,
     policy_gradient_loss,
     rl_loss_hook,
     sampler_mode,
+    source_arguments,
 )
 from seqil.algorithms.setup import Prepared, prepare
 from seqil.algorithms.trainer import finish_run, make_trainer
@@ -230,6 +233,9 @@ class TokenRLObjective:
         self.stats: dict[str, list[float]] = defaultdict(list)
         self.generator: torch.Generator | None = None
         self.pending_generator_state: torch.Tensor | None = None  # set by a resume
+        # False: the decode and the scoring pass each encode the B·k rows themselves (the
+        # reference tests/algorithms/test_token_rl.py compares the shared pass against).
+        self.share_encoder = True
 
     def pop_stats(self) -> dict[str, float]:
         out = {k: sum(v) / len(v) for k, v in self.stats.items() if v}
@@ -275,12 +281,19 @@ class TokenRLObjective:
         )
 
     def _log_probs(
-        self, model: Any, input_ids: torch.Tensor, attention: torch.Tensor, actions: torch.Tensor
+        self,
+        model: Any,
+        input_ids: torch.Tensor,
+        attention: torch.Tensor,
+        actions: torch.Tensor,
+        encoded: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, Any]:
-        """(log π(a_t | s_t) [B, T] under the task mask, the model outputs)."""
+        """(log π(a_t | s_t) [B, T] under the task mask, the model outputs); ``encoded``:
+        the encoder's states over ``input_ids``, when the caller has them."""
         start = self._start_id(model)
         decoder = decoder_inputs(actions, start, self.prepared.pad_id)
-        outputs = model(input_ids=input_ids, attention_mask=attention, decoder_input_ids=decoder)
+        sources = source_arguments(input_ids, encoded)
+        outputs = model(**sources, attention_mask=attention, decoder_input_ids=decoder)
         vocab = outputs.logits.shape[-1]
         allowed = state_masks(self.actions, input_ids, actions, actions.shape[1], vocab)
         picked, _ = masked_log_probs(outputs.logits, actions, allowed.to(outputs.logits.device))
@@ -300,13 +313,19 @@ class TokenRLObjective:
                 self.generator.set_state(self.pending_generator_state)
                 self.pending_generator_state = None
 
-        # 1. k samples per source, as the test-time decoder draws them.
+        # 1. k samples per source, as the test-time decoder draws them. The B sources are
+        # encoded once, in the sampler's mode with gradients, for the decode (detached) and
+        # the scoring pass of step 2: k copies of a row's states, not k encoder passes.
         sources = input_ids.repeat_interleave(k, dim=0)
         source_mask = attention.repeat_interleave(k, dim=0)
+        encoded = None
+        if self.share_encoder:
+            encoded = encode_sources(model, input_ids, attention).repeat_interleave(k, dim=0)
         sample = roll_in(
             model, sources, source_mask, max_length=prepared.task.max_target_length,
             eos_id=eos, pad_id=pad, action_mask=self.actions, sample=True,
             temperature=config.sample_temperature, generator=self.generator,
+            encoder_hidden=encoded,
         )  # fmt: skip
         tokens = sample.tokens.to(device)
         positions = torch.arange(tokens.shape[1], device=device)[None, :]
@@ -314,7 +333,7 @@ class TokenRLObjective:
 
         # 2. The policy's log-probabilities under the sampler's mode (gradients kept).
         with sampler_mode(model):
-            picked, outputs = self._log_probs(model, sources, source_mask, tokens)
+            picked, outputs = self._log_probs(model, sources, source_mask, tokens, encoded)
 
         # 3. Reward model: update on expert vs policy pairs, then score the samples.
         expert_mask = labels != IGNORE_INDEX

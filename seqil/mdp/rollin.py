@@ -225,6 +225,7 @@ def roll_in(
     generator: torch.Generator | None = None,
     forced: torch.Tensor | None = None,
     forced_lengths: torch.Tensor | None = None,
+    encoder_hidden: torch.Tensor | None = None,
 ) -> Rollin:
     """Decode a batch with the mixture policy β π* + (1 − β) π̂, on ``input_ids``' device.
 
@@ -245,6 +246,9 @@ def roll_in(
             the device of ``input_ids``.
         forced, forced_lengths: [B, P] and [B]: row b's first ``forced_lengths[b]`` actions
             are ``forced[b]`` (roll-outs that continue a given prefix, as LOLS needs).
+        encoder_hidden: [B, S, d] the encoder's last hidden states over ``input_ids`` in
+            eval mode, when the caller has them already (an RL step encodes once with
+            gradients for its scoring pass); read detached, in place of an encoder pass.
     """
     if not 0.0 <= beta <= 1.0:
         raise SeqilError(f"beta must be in [0, 1], got {beta}")
@@ -256,6 +260,11 @@ def roll_in(
         raise SeqilError(f"temperature must be > 0, got {temperature}")
     if max_length < 1:
         raise SeqilError(f"max_length must be >= 1, got {max_length}")
+    if encoder_hidden is not None and encoder_hidden.shape[:2] != input_ids.shape:
+        raise SeqilError(
+            f"encoder_hidden must be [B, S, d] over input_ids {tuple(input_ids.shape)}, "
+            f"got {tuple(encoder_hidden.shape)}"
+        )
     from transformers.cache_utils import DynamicCache, EncoderDecoderCache
 
     device = input_ids.device
@@ -297,7 +306,12 @@ def roll_in(
     model.eval()
     start = model.config.decoder_start_token_id
     start = pad_id if start is None else start
-    encoder_outputs = model.get_encoder()(input_ids=input_ids, attention_mask=attention_mask)
+    if encoder_hidden is None:
+        encoder_outputs = model.get_encoder()(input_ids=input_ids, attention_mask=attention_mask)
+    else:
+        from transformers.modeling_outputs import BaseModelOutput
+
+        encoder_outputs = BaseModelOutput(last_hidden_state=encoder_hidden.detach())
     cache = EncoderDecoderCache(DynamicCache(), DynamicCache())
     cache_kw = _cache_kwarg(model)
     decoder_input = torch.full((batch, 1), start, dtype=torch.long, device=device)

@@ -496,3 +496,59 @@ def test_reward_defaults_to_the_tasks_own(task: str, reward: str, tmp_path) -> N
     args = ["--task", task, "--output-dir", str(tmp_path)]
     assert parse_config(SCSTConfig, args, algo="scst").reward == reward
     assert parse_config(SCSTConfig, [*args, "--reward", "bleu"], algo="scst").reward == "bleu"
+
+
+# ---------------------------------------------------------------------- one encoder pass
+@pytest.mark.parametrize(
+    "algo, extra",
+    [
+        ("scst", ()),  # samples and greedy baselines in one decode of 2B rows
+        ("mixed", ("--gamma", "0.5")),  # plus the teacher-forced ML term, dropout on
+        ("mixer", ("--mixer-delta-start", "3", "--baseline", "greedy")),  # a separate greedy
+    ],
+)
+def test_one_encoder_pass_serves_the_decodes_and_the_rl_pass(
+    tmp_path, monkeypatch, algo, extra
+) -> None:
+    """The shared encoder pass changes nothing but the cost: with the same seeds it draws the
+    same samples and gives the same loss and gradients as separate passes, and it leaves the
+    encoder one pass in eval mode (plus the ML term's own, in training mode)."""
+    from seqil.algorithms.rl import RLObjective
+
+    prepared, objective, batch = _objective(
+        algo, tmp_path / algo, "--dropout-rate", "0.3", "--reward", "rougeL", *extra,
+        task="summarize",
+    )  # fmt: skip
+    model = prepared.model
+    encoder = model.get_encoder()
+    original = encoder.forward
+    encoder_modes: list[bool] = []
+
+    def counted(*args, **kwargs):
+        encoder_modes.append(encoder.training)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(encoder, "forward", counted)
+    results = {}
+    for share in (False, True):
+        with pytest.MonkeyPatch.context() as patch:
+            spy = _Spy(patch)
+            encoder_modes.clear()
+            fresh = RLObjective(prepared, objective.rl, share_encoder=share)
+            model.zero_grad()
+            torch.manual_seed(0)  # the same dropout masks for the ML terms
+            loss, _ = fresh.loss(model, dict(batch), batch["example_index"], 0)
+            loss.backward()
+        (_, tokens, _), _ = spy.calls["masked_log_probs"][0]
+        grads = [p.grad.clone() for p in model.parameters() if p.grad is not None]
+        results[share] = tokens, loss.detach(), grads, list(encoder_modes)
+    old_tokens, old_loss, old_grads, old_modes = results[False]
+    tokens, loss, grads, modes = results[True]
+    assert torch.equal(tokens, old_tokens)
+    torch.testing.assert_close(loss, old_loss)
+    assert len(grads) == len(old_grads) > 0
+    for new, old in zip(grads, old_grads, strict=True):
+        torch.testing.assert_close(new, old)
+    ml_passes = [True] * (algo != "scst")  # the ML term keeps its own pass, dropout on
+    assert modes == [False] + ml_passes
+    assert len(old_modes) > len(modes)

@@ -150,6 +150,53 @@ def test_loss_is_reinforce_with_leave_one_out_under_the_samplers_mode(tmp_path: 
     assert stats["reward_model/updates"] == 1.0 and "reward" in stats
 
 
+def test_one_encoder_pass_of_b_rows_serves_the_decode_and_the_scoring_pass(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Encoding the B sources once (k copies of the states) instead of B·k rows in the decode
+    and again in the scoring pass: the same samples, loss and gradients."""
+    import seqil.algorithms.token_rl as token_rl
+    from seqil.algorithms.data import Collator
+
+    config, prepared = _prepared("summarize", tmp_path, extra=("--samples-per-source", "3"))
+    model = prepared.model.train()
+    features = StateFeatures(model, prepared.pad_id)
+    batch = Collator(prepared.pad_id)(list(prepared.train.select(range(4))))
+    encoder = model.get_encoder()
+    original_encoder, original_log_probs = encoder.forward, token_rl.masked_log_probs
+    encoded_rows: list[int] = []
+    scored: list[torch.Tensor] = []  # the sampled tokens the loss scores
+
+    def counted(*args, **kwargs):
+        encoded_rows.append(kwargs["input_ids"].shape[0])
+        return original_encoder(*args, **kwargs)
+
+    def spied(logits, tokens, allowed):
+        scored.append(tokens)
+        return original_log_probs(logits, tokens, allowed)
+
+    monkeypatch.setattr(encoder, "forward", counted)
+    monkeypatch.setattr(token_rl, "masked_log_probs", spied)
+    results = {}
+    for share in (False, True):
+        objective = TokenRLObjective(prepared, config, FixedReward(), features)
+        objective.share_encoder = share
+        encoded_rows.clear()
+        model.zero_grad()
+        loss, _ = objective.loss(model, dict(batch), None, 0)
+        loss.backward()
+        grads = [p.grad.clone() for p in model.parameters() if p.grad is not None]
+        results[share] = scored[-1], loss.detach(), grads, list(encoded_rows)
+    old_tokens, old_loss, old_grads, old_rows = results[False]
+    new_tokens, new_loss, new_grads, new_rows = results[True]
+    assert torch.equal(new_tokens, old_tokens)
+    torch.testing.assert_close(new_loss, old_loss)
+    assert len(new_grads) == len(old_grads) > 0
+    for new, old in zip(new_grads, old_grads, strict=True):
+        torch.testing.assert_close(new, old)
+    assert old_rows == [12, 12] and new_rows == [4]
+
+
 def test_cr_leaves_a_fixed_length_task_unchanged_and_bc_cr_learns(tmp_path: Path) -> None:
     """NER's mask fixes every output's length, so r = 1 gives every sample the same return:
     zero advantages, zero gradients — cr's RL steps cannot move the weights; bc-cr's BC

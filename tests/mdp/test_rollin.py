@@ -240,6 +240,26 @@ def test_per_row_sampling(model, batch) -> None:
     )
 
 
+def test_given_encoder_states_replace_the_encoder_pass(model, batch, monkeypatch) -> None:
+    """encoder_hidden: the decode reads the caller's states (detached), runs no encoder of
+    its own, and draws what it draws from its own pass; a wrong shape is a clear error."""
+    source, mask, _, _ = batch
+    options = dict(max_length=9, eos_id=EOS, pad_id=PAD, sample=True, temperature=5.0)
+    own = roll_in(model, source, mask, generator=torch.Generator().manual_seed(0), **options)
+    with torch.no_grad():
+        states = model.get_encoder()(input_ids=source, attention_mask=mask).last_hidden_state
+    states = states.clone().requires_grad_()  # as an RL step's: the decode must not need it
+    encoder = model.get_encoder()
+    monkeypatch.setattr(encoder, "forward", lambda *a, **k: pytest.fail("encoder ran"))
+    given = roll_in(
+        model, source, mask, generator=torch.Generator().manual_seed(0),
+        encoder_hidden=states, **options,
+    )  # fmt: skip
+    assert torch.equal(given.tokens, own.tokens) and torch.equal(given.lengths, own.lengths)
+    with pytest.raises(SeqilError, match="encoder_hidden"):
+        roll_in(model, source, mask, encoder_hidden=states[:, :3], **options)
+
+
 def test_sample_categorical_matches_the_distribution() -> None:
     from seqil.mdp.rollin import sample_categorical
 
