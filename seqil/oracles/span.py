@@ -359,15 +359,7 @@ class SpanCursor(ExpertCursor):
         self.open_type = torch.full((batch,), -1, dtype=torch.long, device=device)
         self.open_end = torch.full((batch,), -1, dtype=torch.long, device=device)
         self.alive = torch.zeros(batch, dtype=torch.bool, device=device)
-        ids = {
-            (kind, kind_type): token
-            for token, kind, kind_type in zip(
-                oracle.tag_ids,
-                [oracle._kind[i] for i in oracle.tag_ids],
-                [oracle._type[i] for i in oracle.tag_ids],
-                strict=True,
-            )
-        }
+        ids = oracle._id
         types = len(oracle.type_names)
         # Tag id by type; a type without an I- tag never has a chunk longer than one to run.
         self.begin = torch.tensor(
