@@ -491,14 +491,11 @@ class NERTask(Task):
 
         def build(want_inside: bool) -> torch.Tensor:
             row = torch.full((size,), -1, dtype=torch.long)
-            types = sorted({label[2:] for label in self._labels if label != "O"})
-            for token, label in zip(self.tag_ids(tokenizer), self._labels, strict=True):
-                if label == "O":
-                    continue
-                if want_inside:
-                    row[token] = int(label.startswith("I-"))
-                else:
-                    row[token] = types.index(label[2:])
+            parsed = [parse_tag(label, ("B", "I")) for label in self._labels]
+            types = sorted({kind for prefix, kind in parsed if prefix != "O"})
+            for token, (prefix, kind) in zip(self.tag_ids(tokenizer), parsed, strict=True):
+                if prefix != "O":
+                    row[token] = int(prefix == "I") if want_inside else types.index(kind)
             return row
 
         inside = self._cached_row(
@@ -520,16 +517,13 @@ class NERTask(Task):
         import torch
 
         pad, eos = tokenizer.pad_token_id, tokenizer.eos_token_id
-        content = (prefix != pad) & (prefix != eos)
-        # The last content token (pad may lead or trail the prefix; EOS finishes the row).
-        position = torch.arange(1, prefix.shape[1] + 1, device=prefix.device)
-        last = (
-            (content.long() * position).amax(1, keepdim=True) - 1
-            if prefix.shape[1]
-            else (torch.full((prefix.shape[0], 1), -1, dtype=torch.long, device=prefix.device))
-        )
-        previous = prefix.gather(1, last.clamp(min=0)) if prefix.shape[1] else last
-        known = (last >= 0) & (previous < types.shape[0]) & (previous >= 0)
+        # A leading pad column stands for "no tag yet", so an empty prefix needs no branch;
+        # the last content token is found wherever pad sits (leading or trailing).
+        padded = torch.nn.functional.pad(prefix, (1, 0), value=pad)
+        content = (padded != pad) & (padded != eos)
+        position = torch.arange(padded.shape[1], device=prefix.device)
+        previous = padded.gather(1, (content.long() * position).amax(1, keepdim=True))
+        known = (previous >= 0) & (previous < types.shape[0])
         previous_type = torch.where(known, types[previous.clamp(0, types.shape[0] - 1)], -1)
         continues = (previous_type >= 0) & (action_types == previous_type)
         return ~inside | continues

@@ -43,3 +43,18 @@ def _fused_equals_dense(
 @pytest.fixture
 def fused_equals_dense() -> Callable[..., tuple[torch.Tensor, torch.Tensor]]:
     return _fused_equals_dense
+
+
+def _same_update(new: tuple, old: tuple) -> None:
+    """Two RL updates agree: (sampled tokens, loss, parameter gradients) of each."""
+    (tokens, loss, grads), (old_tokens, old_loss, old_grads) = new, old
+    assert torch.equal(tokens, old_tokens)
+    torch.testing.assert_close(loss, old_loss)
+    assert len(grads) == len(old_grads) > 0
+    for grad, old_grad in zip(grads, old_grads, strict=True):
+        torch.testing.assert_close(grad, old_grad)
+
+
+@pytest.fixture
+def same_update() -> Callable[[tuple, tuple], None]:
+    return _same_update

@@ -508,7 +508,7 @@ def test_reward_defaults_to_the_tasks_own(task: str, reward: str, tmp_path) -> N
     ],
 )
 def test_one_encoder_pass_serves_the_decodes_and_the_rl_pass(
-    tmp_path, monkeypatch, algo, extra
+    tmp_path, monkeypatch, algo, extra, same_update
 ) -> None:
     """The shared encoder pass changes nothing but the cost: with the same seeds it draws the
     same samples and gives the same loss and gradients as separate passes, and it leaves the
@@ -542,13 +542,9 @@ def test_one_encoder_pass_serves_the_decodes_and_the_rl_pass(
         (_, tokens, _), _ = spy.calls["masked_log_probs"][0]
         grads = [p.grad.clone() for p in model.parameters() if p.grad is not None]
         results[share] = tokens, loss.detach(), grads, list(encoder_modes)
-    old_tokens, old_loss, old_grads, old_modes = results[False]
-    tokens, loss, grads, modes = results[True]
-    assert torch.equal(tokens, old_tokens)
-    torch.testing.assert_close(loss, old_loss)
-    assert len(grads) == len(old_grads) > 0
-    for new, old in zip(grads, old_grads, strict=True):
-        torch.testing.assert_close(new, old)
+    *old_update, old_modes = results[False]
+    *update, modes = results[True]
+    same_update(update, old_update)
     ml_passes = [True] * (algo != "scst")  # the ML term keeps its own pass, dropout on
     assert modes == [False] + ml_passes
     assert len(old_modes) > len(modes)

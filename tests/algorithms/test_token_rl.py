@@ -151,7 +151,7 @@ def test_loss_is_reinforce_with_leave_one_out_under_the_samplers_mode(tmp_path: 
 
 
 def test_one_encoder_pass_of_b_rows_serves_the_decode_and_the_scoring_pass(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, same_update
 ) -> None:
     """Encoding the B sources once (k copies of the states) instead of B·k rows in the decode
     and again in the scoring pass: the same samples, loss and gradients."""
@@ -187,13 +187,9 @@ def test_one_encoder_pass_of_b_rows_serves_the_decode_and_the_scoring_pass(
         loss.backward()
         grads = [p.grad.clone() for p in model.parameters() if p.grad is not None]
         results[share] = scored[-1], loss.detach(), grads, list(encoded_rows)
-    old_tokens, old_loss, old_grads, old_rows = results[False]
-    new_tokens, new_loss, new_grads, new_rows = results[True]
-    assert torch.equal(new_tokens, old_tokens)
-    torch.testing.assert_close(new_loss, old_loss)
-    assert len(new_grads) == len(old_grads) > 0
-    for new, old in zip(new_grads, old_grads, strict=True):
-        torch.testing.assert_close(new, old)
+    *old_update, old_rows = results[False]
+    *new_update, new_rows = results[True]
+    same_update(new_update, old_update)
     assert old_rows == [12, 12] and new_rows == [4]
 
 
