@@ -252,6 +252,22 @@ def trivial_baselines(task_name: str, run: Path, seed: int = 0) -> dict[str, flo
     return {}
 
 
+def degeneration_stats(run: Path) -> dict[str, float | None]:
+    """Repeat rate and length ratio of a run's test predictions (``seqil evaluate``'s
+    degeneration block: the predictions re-encoded with the run's tokenizer, against the
+    first reference's encoding) — ROUGE-optimising RL is known to game both."""
+    from seqil.evaluation.exposure import degeneration
+    from seqil.mdp.batching import strip_reference
+
+    _, tokenizer, encoded, _, _ = _run_task(run)
+    path = run / "predictions.jsonl"
+    records = [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines()]
+    outputs = [tokenizer(r["prediction"], add_special_tokens=False).input_ids for r in records]
+    eos, pad = tokenizer.eos_token_id, tokenizer.pad_token_id
+    refs = [strip_reference(x, eos, pad) for x in encoded["labels"]][: len(outputs)]
+    return degeneration(outputs, refs)
+
+
 def report(args: argparse.Namespace, seeds: list[int], algos: list[str]) -> str:
     task = args.task
     metrics = {
@@ -291,13 +307,26 @@ def report(args: argparse.Namespace, seeds: list[int], algos: list[str]) -> str:
             out += ["", f"BC's exposure gap (FR − TF error): {mean_std(gaps)}, 95 % t interval "
                     f"over seeds [{low:+.4f}, {high:+.4f}] — {verdict}.", ""]  # fmt: skip
     shown = SHOWN[task]
+    degenerate: dict[tuple[str, int], dict] = {}
+    extra_heads = ""
+    if task == "summarize":
+        degenerate = {
+            (a, s): degeneration_stats(Path(args.out) / f"{a}-seed{s}") for a in algos for s in seeds
+        }
+        refs_rate = next(iter(degenerate.values()))["reference_repeat_rate"]
+        extra_heads = f" | repeat rate (references {refs_rate:.3g}) | length ratio"
     lines = [
-        f"| learner | {' | '.join(shown)} | IQM {primary} | TF error | FR error | gap (FR − TF)"
-        f" | steps | Δ{primary} vs BC [95 % CI] | Δ over seeds [95 % t] |",
-        "|---" * (len(shown) + 8) + "|",
+        f"| learner | {' | '.join(shown)}{extra_heads} | IQM {primary} | TF error | FR error"
+        f" | gap (FR − TF) | steps | Δ{primary} vs BC [95 % CI] | Δ over seeds [95 % t] |",
+        "|---" * (len(shown) + 8 + 2 * bool(degenerate)) + "|",
     ]
     for a in algos:
         cells = [mean_std([metrics[a, s][k] for s in seeds]) for k in shown]
+        if degenerate:
+            cells += [
+                mean_std([degenerate[a, s][k] for s in seeds])
+                for k in ("repeat_rate", "length_ratio")
+            ]
         cells.append(f"{iqm([corpus_value(task, scores[a, s]) for s in seeds]):.4g}")
         cells += [mean_std([metrics[a, s][k] for s in seeds]) for k in ERRORS]
         cells.append(f"{statistics.mean(metrics[a, s]['train_steps'] for s in seeds):.0f}")

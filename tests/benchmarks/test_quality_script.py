@@ -92,3 +92,35 @@ def test_summarisation_floor_is_a_random_extract_beside_lead_k(quality, tmp_path
         f"random extract ({k} source words in order)": pytest.approx(drawn),
         f"lead-{k} (first {k} source words; a reference, not the floor)": pytest.approx(lead),
     }
+
+
+def test_summarisation_degeneration_reads_the_predictions(quality, tmp_path: Path) -> None:
+    """Repeat rate and length ratio of a run's test predictions, counted by hand: the first
+    output repeats one word of three, the second copies its reference."""
+    import json
+
+    from seqil.mdp.batching import strip_reference
+    from seqil.tasks import get_task
+
+    task = get_task("summarize")
+    train = task.load(split="train")
+    tokenizer = task.build_tokenizer(train.select(range(40)))
+    tokenizer.save_pretrained(tmp_path / "tokenizer")
+    config = {"task": "summarize", "data": None, "max_eval_examples": 2}
+    (tmp_path / "config.seqil.json").write_text(json.dumps(config), encoding="utf-8")
+    test = task.load(split="test").select(range(2))
+    word = tokenizer.convert_ids_to_tokens(
+        tokenizer(test["references"][0][0], add_special_tokens=False).input_ids[0]
+    )
+    predictions = [f"{word} the {word}", test["references"][1][0]]
+    (tmp_path / "predictions.jsonl").write_text(
+        "".join(json.dumps({"prediction": p}) + "\n" for p in predictions), encoding="utf-8"
+    )
+    encoded = task.encode(test, tokenizer)
+    eos, pad = tokenizer.eos_token_id, tokenizer.pad_token_id
+    refs = [strip_reference(x, eos, pad) for x in encoded["labels"]]
+    second = refs[1]
+    stats = quality.degeneration_stats(tmp_path)
+    repeats = 1 + sum(t in second[:i] for i, t in enumerate(second))
+    assert stats["repeat_rate"] == pytest.approx(repeats / (3 + len(second)))
+    assert stats["length_ratio"] == pytest.approx((3 + len(second)) / sum(map(len, refs)))
