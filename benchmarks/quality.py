@@ -310,8 +310,9 @@ def report(args: argparse.Namespace, seeds: list[int], algos: list[str]) -> str:
     degenerate: dict[tuple[str, int], dict] = {}
     extra_heads = ""
     if task == "summarize":
+        runs = Path(args.out)
         degenerate = {
-            (a, s): degeneration_stats(Path(args.out) / f"{a}-seed{s}") for a in algos for s in seeds
+            (a, s): degeneration_stats(runs / f"{a}-seed{s}") for a in algos for s in seeds
         }
         refs_rate = next(iter(degenerate.values()))["reference_repeat_rate"]
         extra_heads = f" | repeat rate (references {refs_rate:.3g}) | length ratio"
