@@ -75,13 +75,40 @@ def write_json_atomic(path: str | os.PathLike[str], payload: Any) -> None:
     os.replace(tmp, path)
 
 
+# What an unfinished run leaves behind, each continued by ``--resume``: DAgger-style rounds
+# (``rounds/``), DRIL's ensemble (``ensemble/``) and Trainer checkpoints (``checkpoint-N``).
+PARTIAL_RUN_MARKS = ("rounds", "ensemble", "checkpoint-*")
+
+
+def partial_run_state(out: Path) -> list[str]:
+    """The saved state of an unfinished run in ``out`` (names from ``PARTIAL_RUN_MARKS``)."""
+    if not out.is_dir():
+        return []
+    return sorted(p.name for mark in PARTIAL_RUN_MARKS for p in out.glob(mark))
+
+
 def check_not_clobbering(config: Any) -> None:
-    """Refuse to overwrite a finished run unless resuming or explicitly overwriting."""
+    """Refuse to throw away a run's work: a finished run or a partial one (its rounds,
+    ensemble or checkpoints) is replaced only with ``--overwrite-output-dir`` and continued
+    only with ``--resume``; the two together are contradictory and refused."""
     out = Path(config.output_dir or "")
-    if (out / "metrics.json").exists() and not config.resume and not config.overwrite_output_dir:
+    if config.resume and config.overwrite_output_dir:
+        raise SeqilError(
+            "give --resume (continue the run in --output-dir) or --overwrite-output-dir "
+            "(replace it), not both"
+        )
+    if config.resume or config.overwrite_output_dir:
+        return
+    if (out / "metrics.json").exists():
         raise SeqilError(
             f"{out} already holds a finished run; pass --resume to continue it, "
             "--overwrite-output-dir to replace it, or another --output-dir"
+        )
+    state = partial_run_state(out)
+    if state:
+        raise SeqilError(
+            f"{out} holds an unfinished run ({', '.join(state)}); pass --resume to continue "
+            "it, --overwrite-output-dir to discard it, or another --output-dir"
         )
 
 

@@ -115,6 +115,11 @@ class ImitationConfig(Seq2SeqTrainingArguments):
         self.task_kwargs()  # validates the JSON and the option names early
         if self.data and self.dataset:
             raise SeqilError("give data (a local path) or dataset (a hub name), not both")
+        if self.resume and self.overwrite_output_dir:
+            raise SeqilError(
+                "give --resume (continue the run in --output-dir) or --overwrite-output-dir "
+                "(replace it), not both"
+            )
         if self.tokenizer_kind not in TOKENIZER_KINDS:
             raise SeqilError(f"tokenizer_kind must be one of {TOKENIZER_KINDS}")
         for name in ("vocab_size", "d_model", "num_layers"):
