@@ -18,7 +18,7 @@ from typing import Any, TypeVar
 
 from transformers import HfArgumentParser, Seq2SeqTrainingArguments
 from transformers.trainer_utils import SaveStrategy
-from transformers.training_args import OptimizerNames
+from transformers.training_args import OptimizerNames, ParallelMode
 
 from seqil.errors import SeqilError
 from seqil.models.tokenizer import TOKENIZER_KINDS
@@ -140,10 +140,28 @@ class ImitationConfig(Seq2SeqTrainingArguments):
             # The Trainer's own checks raise ValueError (a traceback from the CLI); report
             # them like ours, on one line.
             raise SeqilError(" ".join(str(error).split())) from None
+        self._check_launch()
         import torch
 
         if not torch.cuda.is_available():
             self.dataloader_pin_memory = False  # pinning only helps a GPU (and warns without)
+
+    def _check_launch(self) -> None:
+        """Refuse a multi-process launch the Trainer does not distribute.
+
+        ``accelerate launch --num_processes 2`` on a CPU without ``--use-cpu true`` starts a
+        process group, yet the Trainer finds no GPU for DDP and trains every rank alone:
+        unsynchronised weights, each rank writing the same run folder, and only a
+        transformers warning to say so.
+        """
+        launched = int(os.environ.get("WORLD_SIZE", "1") or 1)
+        if launched > 1 and self.parallel_mode != ParallelMode.DISTRIBUTED:
+            raise SeqilError(
+                f"launched as {launched} processes (WORLD_SIZE), but the Trainer is not "
+                f"distributed ({self.parallel_mode.value}), so each process would train its "
+                "own unsynchronised copy; on CPUs add --use-cpu true (DDP over gloo), or "
+                "launch one process"
+            )
 
     def _check_trainer_numbers(self) -> None:
         """The Trainer's numeric options, checked before anything is built.

@@ -75,3 +75,21 @@ def test_two_processes_equal_one(tmp_path: Path) -> None:
     assert ma["train_steps"] == mb["train_steps"]
     for key in ("token_accuracy", "oracle_loss"):
         assert mb[key] == pytest.approx(ma[key], abs=1e-6)
+
+
+def test_an_undistributed_multi_process_launch_is_refused(tmp_path: Path) -> None:
+    """The README's `accelerate launch --multi_gpu` on a CPU without `--use-cpu true`: the
+    Trainer finds no GPU for DDP and used to train two unsynchronised copies (weights 0.024
+    apart from one process) into one folder, with only a transformers warning."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    launch = [
+        _accelerate(), "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
+        "--mixed_precision", "no", "--dynamo_backend", "no", "-m", "seqil.cli.main",
+        "train", "--algo", "bc", "--max-steps", "1", "--output-dir", str(tmp_path / "run"),
+    ]  # fmt: skip
+    result = subprocess.run(launch, capture_output=True, text=True, env=env, timeout=300)
+    assert result.returncode != 0
+    assert "seqil: error: launched as 2 processes" in result.stderr
+    assert "--use-cpu true" in result.stderr
+    assert "seqil/algorithms" not in result.stderr  # a one-line error, not our traceback
+    assert not (tmp_path / "run" / "metrics.json").exists()
