@@ -258,6 +258,15 @@ def parse_config(
         raise SeqilError(
             f"{where}: unknown config field(s) {', '.join(unknown)} for {config_class.__name__}"
         )
+    for key in list(defaults):
+        defaults[key] = _checked_value(parser, key, defaults[key], yaml_file)
+
+    def refuse(message: str) -> None:
+        # argparse would print the whole usage (hundreds of Trainer options) above this.
+        raise SeqilError(f"{message} (seqil train --algo {algo_name} --help lists the options)")
+
+    algo_name = defaults.get("algo") or config_class.__name__
+    parser.error = refuse  # type: ignore[method-assign]
     parser.set_defaults(**defaults)
     config, rest = parser.parse_args_into_dataclasses(
         args=list(args), return_remaining_strings=True
@@ -265,3 +274,78 @@ def parse_config(
     if rest:
         raise SeqilError(f"unknown option(s) for {config_class.__name__}: {' '.join(rest)}")
     return config
+
+
+# YAML reads these unquoted words as booleans, which a string or choice field never wants.
+_YAML_BOOLEAN_HINT = " (YAML reads an unquoted yes / no / on / off as a boolean: quote it)"
+
+
+# Fields the Trainer takes as a list from Python though its command line takes one string.
+_LIST_IN_PYTHON = frozenset({"report_to"})
+
+
+def _checked_value(parser: HfArgumentParser, key: str, value: Any, where: str | None) -> Any:
+    """``value`` (from YAML or overrides) checked and converted with the command line's own
+    type for ``--key``, so ``rounds: 2.5`` fails here, naming the file and the key, rather
+    than as a ``TypeError`` once data and model are loaded (argparse defaults skip types)."""
+    action = parser._option_string_actions.get(f"--{key}")
+    if action is None or value is None:
+        return value
+    source = f"{where}: {key}" if where else key
+    convert = action.type
+    choices = list(action.choices) if action.choices else None
+    if choices:
+        expected = "one of " + ", ".join(map(str, choices))
+    elif convert is int:
+        expected = "an integer"
+    elif convert is float:
+        expected = "a number"
+    elif getattr(convert, "__name__", "") == "string_to_bool":
+        expected = "true or false"
+    else:
+        expected = "a string"
+
+    def fail(got: Any, hint: str = "") -> None:
+        raise SeqilError(f"{source}: expected {expected}, got {got!r}{hint}")
+
+    def one(item: Any) -> Any:
+        if isinstance(item, (list, dict)):
+            fail(item)
+        if expected == "true or false":
+            if isinstance(item, bool):
+                return item
+            try:
+                return convert(str(item))
+            except Exception:  # noqa: BLE001 — argparse's own rule, one clear line instead
+                fail(item)
+        if isinstance(item, bool) and convert is not bool:
+            fail(item, _YAML_BOOLEAN_HINT if expected.startswith(("one of", "a string")) else "")
+        if convert is int:
+            if isinstance(item, int):
+                return item
+            try:
+                return int(str(item))  # 2.5 and "2.5" fail here, as on the command line
+            except ValueError:
+                fail(item)
+        if convert is float:
+            try:
+                return float(item)
+            except ValueError:
+                fail(item)
+        if convert is None or convert is str:
+            return item if isinstance(item, str) else str(item)
+        try:
+            converted = convert(str(item))
+        except Exception:  # noqa: BLE001
+            fail(item)
+        if choices and converted not in choices:
+            fail(item)
+        return converted
+
+    if action.nargs in ("+", "*"):
+        return [one(item) for item in (value if isinstance(value, list) else [value])]
+    if isinstance(value, dict) and key == "task_options":
+        return value  # a mapping in YAML; task_kwargs validates its names and values
+    if isinstance(value, list) and key in _LIST_IN_PYTHON:
+        return value
+    return one(value)

@@ -97,3 +97,54 @@ def test_epochs_do_not_matter_under_a_step_budget(tmp_path: Path) -> None:
         config_class, ["--max-steps", "5", "--num-train-epochs", "0", "--output-dir", str(tmp_path)]
     )
     assert config.max_steps == 5
+
+
+@pytest.mark.parametrize(
+    ("line", "message"),
+    [
+        # Each of these used to become an argparse default that skips the type: a TypeError
+        # once data and model were loaded, or 118 lines of usage naming no file.
+        ("rounds: [1, 2]", r"y.yaml: rounds: expected an integer, got \[1, 2\]"),
+        ("rounds: 2.5", "y.yaml: rounds: expected an integer, got 2.5"),
+        ("num_train_epochs: ten", "y.yaml: num_train_epochs: expected a number, got 'ten'"),
+        ("use_cpu: maybe", "y.yaml: use_cpu: expected true or false, got 'maybe'"),
+        ("save_strategy: no", r"y.yaml: save_strategy: expected one of no, .* got False \(YAML"),
+        ("lr_scheduler_type: wavy", "y.yaml: lr_scheduler_type: expected one of linear"),
+        ("task: [ner]", r"y.yaml: task: expected a string, got \['ner'\]"),
+    ],
+)
+def test_yaml_values_are_typed_like_the_command_line(
+    line: str, message: str, tmp_path: Path
+) -> None:
+    yaml_file = tmp_path / "y.yaml"
+    yaml_file.write_text(line + "\n", encoding="utf-8")
+    config_class, _ = get_algorithm("dagger")
+    with pytest.raises(SeqilError, match=message) as info:
+        parse_config(config_class, ["--output-dir", str(tmp_path)], yaml_file=str(yaml_file))
+    assert "\n" not in str(info.value)
+
+
+def test_yaml_values_convert_like_the_command_line(tmp_path: Path) -> None:
+    """What the command line would accept, YAML does too: PyYAML's "1e-3" string is a
+    float, an integer is a float where one is wanted, a quoted choice is the choice, a
+    mapping is the task options."""
+    yaml_file = tmp_path / "y.yaml"
+    yaml_file.write_text(
+        'learning_rate: 1e-3\nnum_train_epochs: 3\nsave_strategy: "no"\nrounds: "3"\n'
+        "task: ner\ntask_options: {oracle: span}\nreport_to: [none]\n",
+        encoding="utf-8",
+    )
+    config_class, _ = get_algorithm("dagger")
+    config = parse_config(config_class, ["--output-dir", str(tmp_path)], yaml_file=str(yaml_file))
+    assert config.learning_rate == 0.001 and isinstance(config.learning_rate, float)
+    assert config.num_train_epochs == 3.0 and config.rounds == 3
+    assert config.save_strategy.value == "no"
+    assert config.task_kwargs()["oracle"] == "span"
+
+
+def test_a_bad_command_line_value_is_one_line(tmp_path: Path) -> None:
+    """argparse used to print the usage of every Trainer option above the error."""
+    config_class, _ = get_algorithm("dagger")
+    with pytest.raises(SeqilError, match="argument --rounds: invalid int value: '2.5'") as info:
+        parse_config(config_class, ["--rounds", "2.5", "--output-dir", str(tmp_path)])
+    assert "\n" not in str(info.value) and "--help" in str(info.value)
