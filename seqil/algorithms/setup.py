@@ -12,6 +12,7 @@ from typing import Any
 
 import torch
 
+from seqil.errors import SeqilError
 from seqil.mdp.actions import TaskActions
 from seqil.runs import TOKENIZER_DIR
 
@@ -82,6 +83,8 @@ def prepare(
     eval_raw = task.load(config.source, split=config.eval_split)
     if config.max_eval_examples is not None:
         eval_raw = eval_raw.select(range(min(config.max_eval_examples, len(eval_raw))))
+    _check_not_empty(config, train_raw, "train")
+    _check_not_empty(config, eval_raw, config.eval_split)
 
     source = model_dir or config.model
     if source is not None:
@@ -115,6 +118,19 @@ def prepare(
         train=task.encode(train_raw, tokenizer),
         eval_raw=eval_raw,
         eval=task.encode(eval_raw, tokenizer),
+    )
+
+
+def _check_not_empty(config: Any, split: Any, name: str) -> None:
+    """An empty split, refused before training: an empty evaluation split used to surface
+    only after the last step, as ``Column 'labels' doesn't exist`` in the final decode."""
+    if len(split) > 0:
+        return
+    where = config.source or f"the {config.task} task's embedded data"
+    raise SeqilError(
+        f"the {name!r} split of {where} has no examples: give more data, split files "
+        "(train / dev / test), a larger dev_size or test_size task option, or another "
+        "--eval-split"
     )
 
 

@@ -106,3 +106,19 @@ def test_bad_trainer_numbers_are_one_line_errors(
     assert len(lines) == 1 and lines[0].startswith("seqil: error: " + field), err
     assert "Traceback" not in err
     assert not (tmp_path / "run").exists()  # refused before anything was built
+
+
+def test_an_empty_evaluation_split_is_refused_before_training(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Five sentences leave the default dev split (a tenth of them, rounded) empty: this
+    used to train to the end, then fail in the final decode (`Column 'labels' doesn't
+    exist`)."""
+    data = tmp_path / "five.txt"
+    data.write_text("".join(f"the cat sat on mat {i} .\n" for i in range(5)), encoding="utf-8")
+    out = tmp_path / "run"
+    code = main(["train", "--algo", "bc", "--data", str(data), "--output-dir", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "'validation' split of" in err and "five.txt has no examples" in err
+    assert not out.exists()
