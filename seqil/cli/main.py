@@ -241,6 +241,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from seqil.evaluation.report import to_markdown
 
     hf_logging.set_verbosity_error()
+    hf_logging.disable_progress_bar()  # the weights' loading bar: noise above the report
     report = run_evaluation(
         args.model, task=args.task, data=args.data, dataset=args.dataset, split=args.split,
         beams=beams, max_examples=args.max_examples, output=args.output,

@@ -33,6 +33,31 @@ def load_policy(model_dir: str, *, trust_remote_code: bool = False) -> tuple[Any
     return model, tokenizer
 
 
+def _check_model_path(model: str, task: str | None) -> None:
+    """Say what ``model`` is when it cannot be evaluated: a missing folder, a file, or the
+    report folder ``seqil evaluate --output`` writes (not a run)."""
+    path = Path(model).expanduser()
+    if not path.exists():
+        # "name" or "org/name" may be a hub model (which needs --task); a path that starts
+        # in a folder that is here, or with . / ~, is a missing local folder.
+        parts = model.split("/")
+        hub_like = not model.startswith((".", "/", "~")) and len(parts) <= 2
+        hub_like = hub_like and not (len(parts) == 2 and Path(parts[0]).is_dir())
+        if task is None or not hub_like:
+            hint = " (a hub model name also needs --task)" if hub_like else ""
+            raise SeqilError(f"no such directory: {model}{hint}")
+        return
+    if not path.is_dir():
+        raise SeqilError(f"{model} is a file: pass a run folder, a saved model or a hub name")
+    if (path / "report.json").is_file() and not (path / "config.json").is_file():
+        try:
+            evaluated = json.loads((path / "report.json").read_text(encoding="utf-8"))["model"]
+        except (OSError, ValueError, KeyError, TypeError):
+            evaluated = None
+        hint = f" (it evaluated {evaluated}: pass that folder)" if evaluated else ""
+        raise SeqilError(f"{model} is an evaluation report, not a run{hint}")
+
+
 def run_evaluation(
     model: str,
     *,
@@ -65,10 +90,14 @@ def run_evaluation(
     from seqil.tasks import get_task
 
     started = time.perf_counter()
+    _check_model_path(model, task)
     saved = read_run_config(model)
     task_name = task or saved.get("task")
     if not task_name:
-        raise SeqilError(f"{model} is not a seqil run folder (no config.seqil.json): pass --task")
+        raise SeqilError(
+            f"{model} is not a seqil run folder (no config.seqil.json): pass --task to "
+            "evaluate a plain saved or hub model"
+        )
     options: dict[str, Any] = {}
     if task_name == saved.get("task"):
         raw_options = saved.get("task_options") or {}
@@ -99,6 +128,11 @@ def run_evaluation(
             f"{model} holds a {type(policy_model).__name__}, which has no beam search: "
             f"evaluate it with --beams 1 (asked for {','.join(map(str, widths))})"
         )
+    problem = the_task.tokenizer_problem(tokenizer)
+    if problem:
+        trained = saved.get("task")
+        why = f": it was trained for task {trained!r}" if trained and trained != task_name else ""
+        raise SeqilError(f"the tokenizer of {model} {problem}{why}")
     encoded = the_task.encode(raw, tokenizer)
     vocab = int(policy_model.config.vocab_size)
     teacher_policy = None

@@ -459,6 +459,11 @@ class Task(abc.ABC):
             row[index] = True
         return row
 
+    def tokenizer_problem(self, tokenizer: PreTrainedTokenizerBase) -> str | None:
+        """Why ``tokenizer`` cannot serve this task, as the end of a sentence ("has no tag
+        'O'"), or None when it can. Any vocabulary serves text tasks; see ``NERTask``."""
+        return None
+
     # ------------------------------------------------------------------ expert & metrics
     def oracle(self, tokenizer: PreTrainedTokenizerBase | None = None) -> Any:
         """The task's expert (``seqil.oracles.get_oracle(oracle_name, eos_id=…)``)."""

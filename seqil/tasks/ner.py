@@ -442,6 +442,15 @@ class NERTask(Task):
             "labels": labels["input_ids"],
         }
 
+    def tokenizer_problem(self, tokenizer: Any) -> str | None:
+        """The first label that is not a single token of ``tokenizer`` (a tag the policy
+        could never emit), or None."""
+        for label in self._labels:
+            encoded = tokenizer.convert_tokens_to_ids(label)
+            if encoded is None or encoded == tokenizer.unk_token_id:
+                return f"has no tag {label!r}"
+        return None
+
     def tag_ids(self, tokenizer: Any = None) -> list[int]:
         """The token id of every label, in :attr:`label_names` order."""
         tokenizer = self._tok(tokenizer)

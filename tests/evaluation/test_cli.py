@@ -120,3 +120,37 @@ def test_clear_errors(runs, tmp_path: Path, capsys) -> None:
     bad.write_text("{not json")
     assert main(["compare", str(bad)]) == 2
     assert "line 1" in capsys.readouterr().err
+
+
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    return err
+
+
+def test_evaluate_says_what_the_path_is(runs, tmp_path: Path, capsys) -> None:
+    """A missing path or a report folder used to get "not a seqil run folder … pass --task",
+    and passing --task then failed differently."""
+    missing = tmp_path / "runs" / "nope"
+    for extra in ([], ["--task", "ner"]):
+        assert main(["evaluate", "--model", str(missing), *extra]) == 2
+        assert f"no such directory: {missing}" in _one_line_error(capsys)
+    assert main(["evaluate", "--model", "t5-tiny-nowhere"]) == 2
+    err = _one_line_error(capsys)
+    assert "no such directory: t5-tiny-nowhere (a hub model name also needs --task)" in err
+    report = tmp_path / "report"
+    assert main(["evaluate", "--model", str(runs["bc"]), "--max-examples", "4",
+                 "--output", str(report)]) == 0  # fmt: skip
+    capsys.readouterr()
+    for extra in ([], ["--task", "descramble"]):
+        assert main(["evaluate", "--model", str(report), *extra]) == 2
+        err = _one_line_error(capsys)
+        assert f"{report} is an evaluation report, not a run (it evaluated {runs['bc']}" in err
+
+
+def test_evaluate_names_the_task_a_tokenizer_was_trained_for(runs, capsys) -> None:
+    """A descrambling run judged as NER used to fail mid-progress-bar with library advice."""
+    assert main(["evaluate", "--model", str(runs["bc"]), "--task", "ner"]) == 2
+    err = _one_line_error(capsys)
+    assert f"the tokenizer of {runs['bc']} has no tag '" in err
+    assert err.rstrip().endswith("it was trained for task 'descramble'")
