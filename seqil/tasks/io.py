@@ -12,6 +12,7 @@ import csv
 import io
 import json
 import random
+import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -233,7 +234,31 @@ def read_sentences(path: PathLike, encoding: str = "utf-8") -> list[tuple[int, s
     out = [(n, line.strip()) for n, line in read_lines(path, encoding) if line.strip()]
     if not out:
         raise DataFormatError(str(path), None, "no sentences: every line is empty")
+    _refuse_token_columns(path, out)
     return out
+
+
+# A CoNLL line's last column: O, or a B- / I- / E- / S- / L- / U- tag.
+_TAG = re.compile(r"^(O|[BIESLU]-\S+)$")
+
+
+def _refuse_token_columns(path: PathLike, lines: list[tuple[int, str]]) -> None:
+    """Refuse a CoNLL file (token and tag columns) read as sentences: each ``word  O`` line
+    would otherwise become a two-word "sentence" (a WNUT-17 folder gave 10,186 of them)."""
+    head = lines[:200]
+    tagged = [
+        (n, text)
+        for n, text in head
+        if 2 <= len(text.split()) <= 4 and _TAG.match(text.split()[-1])
+    ]
+    if len(tagged) >= 3 and len(tagged) >= 0.9 * len(head):
+        n, text = tagged[0]
+        raise DataFormatError(
+            str(path),
+            f"line {n}",
+            f"{text!r} is a token / tag row of CoNLL named-entity data, not a sentence "
+            "(this task reads one sentence per line); it is data for --task ner",
+        )
 
 
 # ---------------------------------------------------------------------------- JSON / CSV

@@ -119,3 +119,27 @@ def test_paths_and_hub_names(tmp_path: Path) -> None:
         as_local_paths([tmp_path, tmp_path / "missing.txt"])
     with pytest.raises(SeqilError, match="empty list"):
         as_local_paths([])
+
+
+def test_conll_columns_are_not_read_as_sentences(tmp_path: Path) -> None:
+    """`seqil data --task descramble --data <a CoNLL folder>` used to make every `word\tO`
+    row a two-word sentence."""
+    conll = write(
+        tmp_path / "train.conll",
+        "-DOCSTART-\tO\n\nParis\tB-LOC\nis\tO\nlovely\tO\n\nJohn\tB-PER\nSmith\tI-PER\n",
+    )
+    with pytest.raises(DataFormatError, match=r"train.conll, line 1: .* is a token / tag row"):
+        read_sentences(conll)
+    # Sentences that happen to end in a tag-like word, and short lines, stay sentences.
+    text = write(tmp_path / "s.txt", "Paris is lovely .\nSay O\nWe met in B-Hall today .\n")
+    assert [line for _, line in read_sentences(text)][1] == "Say O"
+
+
+def test_a_conll_folder_for_descrambling_is_refused(tmp_path: Path) -> None:
+    from seqil.tasks import get_task
+
+    rows = "".join(f"word{i}\tO\nName{i}\tB-PER\n\n" for i in range(20))
+    for split in ("train", "dev", "test"):
+        write(tmp_path / f"{split}.conll", rows)
+    with pytest.raises(DataFormatError, match="it is data for --task ner"):
+        get_task("descramble").load(str(tmp_path), split="train")
