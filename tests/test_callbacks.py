@@ -243,6 +243,19 @@ def test_rl_loss_callback_in_a_plain_script(tmp_path, monkeypatch) -> None:
         RLLossCallback(task, tok, rewardz="rougeL")
 
 
+def test_rl_callback_refuses_an_unknown_reward_when_built() -> None:
+    """It used to construct and fail only at ``.attach()``, as its docstring said it would not."""
+    from seqil.callbacks import RLLossCallback
+    from seqil.tasks import get_task
+
+    task = get_task("ner")
+    with pytest.raises(SeqilError, match="unknown reward 'nosuch'; expected one of: .*rougeL"):
+        RLLossCallback(task, None, reward="nosuch")
+    with pytest.raises(SeqilError, match="unknown reward 'nosuch'"):
+        RLLossCallback(task, None, reward="rougeL:0.5,nosuch:0.5")
+    assert RLLossCallback(task, None, reward="rougeL:0.5,cb_rewards:person:0.5").options
+
+
 def test_dagger_callback_rounds_never_share_a_seed_stream(monkeypatch) -> None:
     """Round i of seed s and round j of seed s' draw different streams whenever (s, i) ≠
     (s', j) — with seed + i, round 2 of seed 0 replayed round 1 of seed 1."""

@@ -43,10 +43,10 @@ import torch
 
 from seqil.algorithms.config import ImitationConfig
 from seqil.algorithms.data import Collator
-from seqil.algorithms.rewards import RewardSet, parse_reward_spec
+from seqil.algorithms.rewards import BUILTIN, RewardSet, parse_reward_spec
 from seqil.algorithms.setup import Prepared, prepare
 from seqil.algorithms.trainer import ImitationTrainer, finish_run
-from seqil.errors import SeqilError
+from seqil.errors import SeqilError, UnknownNameError
 from seqil.mdp.actions import state_masks
 from seqil.mdp.batching import pad_batch, strip_reference
 from seqil.mdp.rollin import roll_in
@@ -141,7 +141,11 @@ def check_rl_options(options: Any) -> None:
         raise SeqilError("mixer_delta_start and mixer_delta_increment must be >= 0")
     if options.mixer_delta_every < 1:
         raise SeqilError("mixer_delta_every must be >= 1")
-    parse_reward_spec(options.reward)  # a malformed spec fails here
+    # A malformed spec or an unknown name fails here, before data and model are loaded
+    # (``module:function`` paths are imported when the reward is built).
+    for name, _ in parse_reward_spec(options.reward):
+        if name not in BUILTIN and ":" not in name:
+            raise UnknownNameError("reward", name, BUILTIN)
 
 
 def rl_options(**options: Any) -> SimpleNamespace:

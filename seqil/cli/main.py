@@ -317,7 +317,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def _cmd_rollout(args: argparse.Namespace) -> int:
     from seqil.cli.demo import run_demo
+    from seqil.errors import SeqilError
 
+    if args.episodes < 1:
+        raise SeqilError(f"--episodes must be >= 1, got {args.episodes}")
     tasks = [name.strip() for name in args.tasks.split(",") if name.strip()]
     run_demo(tasks, episodes=args.episodes, split=args.split, seed=args.seed)
     return 0

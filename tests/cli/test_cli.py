@@ -122,3 +122,9 @@ def test_an_empty_evaluation_split_is_refused_before_training(
     assert code == 2 and len(err.strip().splitlines()) == 1, err
     assert "'validation' split of" in err and "five.txt has no examples" in err
     assert not out.exists()
+
+
+def test_rollout_names_a_bad_episode_count(capsys: pytest.CaptureFixture[str]) -> None:
+    """`--episodes 0` used to say "metric 'bleu': no examples to score"."""
+    assert main(["rollout", "--episodes", "0"]) == 2
+    assert capsys.readouterr().err.strip() == "seqil: error: --episodes must be >= 1, got 0"
