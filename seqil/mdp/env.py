@@ -146,7 +146,8 @@ class SeqilEnv(gym.Env):
         info = self._info()
         if terminated or truncated:
             info["loss"] = float(self._mdp.losses()[0])
-            info["prediction"] = self.tokenizer.decode(self._output(), skip_special_tokens=True)
+            # The metrics' rule (seqil.metrics.text.UNK_TEXT): <unk> stays one word.
+            info["prediction"] = self.task.decode(self._output(), self.tokenizer)
         return self._observation(), float(result.reward[0]), terminated, truncated, info
 
     def render(self) -> str | None:

@@ -100,8 +100,24 @@ def _ref_streams(references: list[list[str]]) -> list[list[str | None]]:
     return [[refs[k] if k < len(refs) else None for refs in references] for k in range(width)]
 
 
+# The one rule for the unknown token in text metrics: a decoded output keeps it visible as
+# one word, ``<unk>`` (``Task.decode``, the environments' ``info["prediction"]``), and every
+# text metric counts it as one word that matches no reference word. rouge-score reads
+# ``<unk>`` as the single word "unk" and GLEU splits on whitespace, so both already do;
+# sacrebleu's tokenisers would split it into ``< unk >``, three words (a descrambling BLEU
+# length ratio of 1.24 on outputs that are permutations of the source), so for sacrebleu it
+# becomes U+2047 "⁇", SentencePiece's own rendering of an unknown piece: one token that no
+# reference holds.
+UNK_TEXT = "<unk>"
+UNK_FOR_SACREBLEU = "\u2047"
+
+
 class _SacreMetric(Metric):
-    """Shared plumbing: sacrebleu metric objects built once, options checked up front."""
+    """Shared plumbing: sacrebleu metric objects built once, options checked up front, and
+    ``<unk>`` in a prediction counted as one word (see ``UNK_TEXT``)."""
+
+    def _prediction(self, prediction: Any, index: int | None) -> Any:
+        return super()._prediction(prediction, index).replace(UNK_TEXT, UNK_FOR_SACREBLEU)
 
     def _build(self, cls: Any, options: dict[str, Any]) -> Any:
         if "references" in options:

@@ -43,7 +43,24 @@ def test_expert_rollout_reaches_zero_loss(env: gymnasium.Env) -> None:
             steps += 1
         assert terminated and info["loss"] == 0.0 and total == 0.0
         base = env.unwrapped
-        assert info["prediction"] == base.tokenizer.decode(base.reference, skip_special_tokens=True)
+        assert info["prediction"] == base.task.decode(base.reference, base.tokenizer)
+
+
+def test_the_prediction_keeps_unknown_words_as_one_word() -> None:
+    """The metrics' rule for <unk> (seqil.metrics.text.UNK_TEXT) holds in roll-outs too: the
+    expert's prediction has one word per reference token; `seqil rollout` used to drop them."""
+    env = gymnasium.make("seqil/Descramble-v0", split="validation")
+    base = env.unwrapped
+    unk = base.tokenizer.unk_token_id
+    index = next(i for i in range(len(base.dataset)) if unk in base._references[i])
+    _, info = env.reset(options={"index": index})
+    done = False
+    while not done:
+        _, _, terminated, truncated, info = env.step(info["optimal_actions"][0])
+        done = terminated or truncated
+    assert "<unk>" in info["prediction"].split()
+    assert len(info["prediction"].split()) == len(base.reference)
+    env.close()
 
 
 def test_wrong_action_costs(env: gymnasium.Env) -> None:

@@ -221,3 +221,23 @@ def test_text_metrics_known_values() -> None:
     assert get_metric("chrf").score("", "the cat") == 0.0
     assert get_metric("gleu").score("a b c", "a b d") == pytest.approx(3 / 6)
     assert get_metric("rouge2").score("the cat sat", "the cat ran") == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("tokenize", ["13a", "intl", "none"])
+def test_an_unknown_word_is_one_unmatched_word_in_bleu_and_chrf(tokenize: str) -> None:
+    """sacrebleu split the literal <unk> into `< unk >`: three hypothesis words (a BLEU length
+    ratio of 1.24 on permutations). Now <unk> scores exactly as a word no reference holds."""
+    import sacrebleu
+
+    hyp, ref = "the cat <unk> on the mat", "the cat sat on the mat"
+    stand_in = hyp.replace("<unk>", "zzqx")  # a word in no reference, counted by sacrebleu
+    ours = get_metric("bleu", tokenize=tokenize).compute([hyp], [[ref]])
+    theirs = sacrebleu.corpus_bleu([stand_in], [[ref]], tokenize=tokenize)
+    assert ours["bleu_hyp_len"] == theirs.sys_len == 6
+    assert ours["bleu"] == pytest.approx(theirs.score)
+    assert get_metric("bleu", tokenize=tokenize).score(hyp, [ref]) == pytest.approx(
+        sacrebleu.sentence_bleu(stand_in, [ref], tokenize=tokenize).score
+    )
+    # chrF counts characters: the stand-in here is one character, as "⁇" is.
+    chrf = get_metric("chrf").compute([hyp], [[ref]])["chrf"]
+    assert chrf == pytest.approx(sacrebleu.corpus_chrf([hyp.replace("<unk>", "q")], [[ref]]).score)
