@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from transformers import Seq2SeqTrainer, Seq2SeqTrainingArguments, TrainerCallback
 
@@ -102,6 +103,24 @@ def test_the_readme_script_runs_dagger_and_logs_exposure(tmp_path, monkeypatch) 
     for t, label in enumerate(row["labels"]):
         if label >= 0:
             assert label in oracle.optimal_actions(prefix[:t], reference), t
+    # compute_metrics_for's figures are the masked greedy decode's (seqil evaluate's), not
+    # the unmasked teacher-forced logits' (token τ ≈ −0.99 there, every epoch).
+    from seqil.mdp.actions import TaskActions
+    from seqil.mdp.batching import strip_reference
+    from seqil.mdp.rollin import decode_dataset
+
+    trainer = namespace["trainer"]
+    model, eos, pad = trainer.model, tokenizer.eos_token_id, tokenizer.pad_token_id
+    encoded = trainer.eval_dataset
+    outputs = decode_dataset(
+        model, TaskActions(task, tokenizer, model.config.vocab_size), encoded,
+        max_length=task.max_target_length, eos_id=eos, pad_id=pad, batch_size=64, progress=False,
+    )  # fmt: skip
+    references = [strip_reference(x, eos, pad) for x in encoded["labels"]]
+    tau = float(np.mean(task.token_scores(outputs, references)["token_kendall_tau"]))
+    logged = [h["eval_token_kendall_tau"] for h in history if "eval_token_kendall_tau" in h]
+    assert len(logged) == 3 and logged[-1] == pytest.approx(tau, abs=1e-9)
+    assert tau > -0.5
 
 
 class SpyCollator:

@@ -73,6 +73,26 @@ class SeqilTrainerMixin:
             model, inputs, return_outputs=return_outputs, num_items_in_batch=num_items_in_batch
         )
 
+    def prediction_step(self, model, inputs, prediction_loss_only, ignore_keys=None, **kwargs):
+        """With ``compute_metrics_for(task, tokenizer)`` as ``compute_metrics``, predict by
+        the task's masked greedy decode (``seqil evaluate``'s greedy output) instead of the
+        Trainer's unmasked teacher-forced logits, whose argmax repeats frequent tokens
+        (descrambling's τ near −1 where the masked decode gives −0.1). The loss is the
+        Trainer's, unchanged."""
+        task = getattr(self.compute_metrics, "seqil_task", None)
+        if task is None or prediction_loss_only:
+            return super().prediction_step(  # type: ignore[misc]
+                model, inputs, prediction_loss_only, ignore_keys=ignore_keys, **kwargs
+            )
+        loss, _, _ = super().prediction_step(  # type: ignore[misc]
+            model, inputs, True, ignore_keys=ignore_keys, **kwargs
+        )
+        return (
+            loss,
+            masked_greedy(model, task, self.compute_metrics.seqil_tokenizer, inputs),
+            (inputs.get("labels")),
+        )
+
     def log(self, logs: dict[str, float], *args: Any, **kwargs: Any) -> None:
         # Added here, not in a callback's on_log: by then log_history and the report_to
         # integrations have already taken the dict.
@@ -80,3 +100,29 @@ class SeqilTrainerMixin:
             for provider in getattr(self, "seqil_log_providers", ()):
                 logs.update(provider())
         super().log(logs, *args, **kwargs)  # type: ignore[misc]
+
+
+def masked_greedy(model: torch.nn.Module, task: Any, tokenizer: Any, inputs: dict[str, Any]):
+    """[B, T] greedy outputs of ``model`` under ``task``'s action mask for a batch's sources
+    (EOS kept, padded with the pad id): the decode ``seqil evaluate`` scores."""
+    from seqil.mdp.actions import TaskActions
+    from seqil.mdp.rollin import roll_in
+
+    pad, eos = int(tokenizer.pad_token_id), int(tokenizer.eos_token_id)
+    input_ids = inputs["input_ids"]
+    attention_mask = inputs.get("attention_mask")
+    if attention_mask is None:
+        attention_mask = (input_ids != pad).long()
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        rollin = roll_in(
+            model, input_ids, attention_mask, max_length=task.max_target_length, eos_id=eos,
+            pad_id=pad, action_mask=TaskActions(task, tokenizer, model.config.vocab_size),
+        )  # fmt: skip
+    model.train(was_training)
+    rows = [[*row, eos] for row in rollin.outputs()]
+    out = torch.full((len(rows), max(map(len, rows))), pad, dtype=torch.long)
+    for i, row in enumerate(rows):
+        out[i, : len(row)] = torch.tensor(row, dtype=torch.long)
+    return out.to(input_ids.device)

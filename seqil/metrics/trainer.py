@@ -41,8 +41,10 @@ def compute_metrics_for(
       their argmax at each labelled position: the per-step choice given the reference
       prefix, not a free-running output.
 
-    Neither form applies the task's action mask (seqil's own decoders do), so the numbers
-    are not those of ``seqil evaluate``'s masked greedy decode.
+    Neither form applies the task's action mask. A ``SeqilTrainerMixin`` trainer
+    (``SeqilSeq2SeqTrainer``) therefore reads the task and tokenizer this function carries
+    (``seqil_task``, ``seqil_tokenizer``) and predicts by the task's masked greedy decode,
+    generated ids like the first form: the output ``seqil evaluate`` scores.
 
     A prediction ends at its first EOS. The references are the labels decoded the same
     way, i.e. the *encoded* targets: truncated to ``max_target_length`` and with words
@@ -117,6 +119,11 @@ def compute_metrics_for(
                 values = list(values)
                 metrics[name] = float(sum(values) / len(values)) if values else 0.0
         return metrics
+
+    # A SeqilTrainerMixin trainer (SeqilSeq2SeqTrainer) reads these and predicts by the
+    # task's masked greedy decode, so its figures are seqil evaluate's, not the logits'.
+    compute_metrics.seqil_task = task  # type: ignore[attr-defined]
+    compute_metrics.seqil_tokenizer = tokenizer  # type: ignore[attr-defined]
 
     return compute_metrics
 
