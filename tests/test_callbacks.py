@@ -123,6 +123,16 @@ def test_the_readme_script_runs_dagger_and_logs_exposure(tmp_path, monkeypatch) 
     assert tau > -0.5
 
 
+def test_the_readme_exposure_snippet_runs_as_written(tmp_path, monkeypatch) -> None:
+    """It used to hand the Trainer the raw splits (texts), which it cannot batch."""
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    exec(_readme_block("callback = ExposureBiasCallback(task, tokenizer, dev"), namespace)
+    history = namespace["trainer"].state.log_history
+    logged = [h for h in history if "eval_exposure/fr_error" in h]
+    assert len(logged) == 2 and 0 <= logged[-1]["eval_exposure/fr_error"] <= 1
+
+
 class SpyCollator:
     """The engine's collator, remembering which rounds each batch drew from."""
 
