@@ -16,6 +16,11 @@ serves episodes of the token-level MDP (docs/design.md §2):
   ``action_mask`` (int8 [V], the task's allowed actions) and ``index`` (the example); at the
   end also ``loss`` and ``prediction`` (the decoded output).
 
+The action mask is advisory by default, as in most gymnasium environments with an
+``action_mask``: an action outside it is applied and charged by the loss (a policy that
+ignores the mask runs to truncation with a large loss). ``enforce_mask=True`` refuses such
+an action instead, with a ``SeqilError`` naming it.
+
 These environments are for inspection and for RL libraries that want a gymnasium API. Each
 holds a ``TokenMDP`` (``seqil.mdp.batched``) of batch one for its state, rewards, optimal
 actions and allowed actions (the task's constraint as ``TaskActions``), so it runs the same
@@ -47,6 +52,8 @@ class SeqilEnv(gym.Env):
         max_source_length / max_target_length: observation sizes (default: the task's).
         shaping: per-token potential-based rewards instead of a terminal reward.
         task_options: passed to ``get_task``.
+        enforce_mask: refuse an action outside ``info["action_mask"]`` (default: apply it
+            and let the loss charge it).
     """
 
     metadata = {"render_modes": ["ansi"]}
@@ -62,6 +69,7 @@ class SeqilEnv(gym.Env):
         shaping: bool = False,
         render_mode: str | None = None,
         task_options: dict[str, Any] | None = None,
+        enforce_mask: bool = False,
     ) -> None:
         import torch
 
@@ -70,6 +78,7 @@ class SeqilEnv(gym.Env):
         if render_mode not in (None, "ansi"):
             raise SeqilError(f"render_mode must be None or 'ansi', got {render_mode!r}")
         self.render_mode = render_mode
+        self.enforce_mask = bool(enforce_mask)
         self.task = get_task(task, **(task_options or {}))
         dataset = self.task.load(data, split=split)
         self.dataset = dataset
@@ -140,6 +149,11 @@ class SeqilEnv(gym.Env):
         action = int(action)
         if not self.action_space.contains(action):
             raise SeqilError(f"action {action} is outside Discrete({self.vocab_size})")
+        if self.enforce_mask and not bool(self._mdp.allowed_actions()[0, action]):
+            raise SeqilError(
+                f"action {action} ({self.tokenizer.convert_ids_to_tokens(action)!r}) is not "
+                "allowed here (info['action_mask'] is 0 for it; enforce_mask=True refuses it)"
+            )
         result = self._mdp.step(self._torch.tensor([action]))
         terminated, truncated = bool(result.terminated[0]), bool(result.truncated[0])
         assert result.reward is not None  # the episode has its reference

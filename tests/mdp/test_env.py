@@ -129,3 +129,23 @@ def test_random_episodes_agree_with_the_task_and_oracle(env: gymnasium.Env, shap
         else:
             assert reward == pytest.approx(-loss, abs=1e-12)
         assert terminated == (action == base.eos_id) and truncated == (not terminated)
+
+
+def test_the_mask_is_advisory_unless_enforced() -> None:
+    """By default a forbidden action is applied and charged; enforce_mask refuses it."""
+    from seqil.errors import SeqilError
+
+    for enforce in (False, True):
+        env = gymnasium.make("seqil/NER-v0", split="validation", enforce_mask=enforce)
+        _, info = env.reset(options={"index": 0})
+        forbidden = int(np.flatnonzero(info["action_mask"] == 0)[-1])
+        if enforce:
+            with pytest.raises(SeqilError, match=rf"action {forbidden} .* is not allowed here"):
+                env.step(forbidden)
+            env.step(int(info["optimal_actions"][0]))  # an allowed one still steps
+        else:
+            _, _, terminated, truncated, info = env.step(forbidden)
+            while not (terminated or truncated):
+                _, _, terminated, truncated, info = env.step(info["optimal_actions"][0])
+            assert info["loss"] > 0
+        env.close()
