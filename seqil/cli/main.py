@@ -22,6 +22,9 @@ def _build_parser() -> argparse.ArgumentParser:
         description="Sequence generation as imitation learning: token-level MDPs, expert "
         "oracles and learners for Hugging Face seq2seq policies.",
     )
+    from seqil import __version__
+
+    parser.add_argument("--version", action="version", version=f"seqil {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
@@ -183,11 +186,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     config_class, train = get_algorithm(args.algo)
     if args.help:
-        from transformers import HfArgumentParser
-
-        helper = HfArgumentParser(config_class)
-        helper.prog = f"seqil train --algo {args.algo}"
-        print(helper.format_help())
+        print(_train_help(args.algo, config_class))
         return 0
     import shlex
 
@@ -201,6 +200,43 @@ def _cmd_train(args: argparse.Namespace) -> int:
     for key, value in metrics.items():
         print(f"  {key:<24} {value:.4f}")
     return 0
+
+
+def _train_help(algo: str, config_class: type) -> str:
+    """The learner's own options first, then seqil's shared ones, then the Trainer's under
+    their own heading, each with its default: HfArgumentParser alone prints ~700 lines of
+    TrainingArguments with the seqil options last."""
+    from dataclasses import fields
+
+    from transformers import HfArgumentParser, Seq2SeqTrainingArguments
+
+    from seqil.algorithms.config import ImitationConfig
+
+    helper = HfArgumentParser(config_class)
+    trainer_fields = {f.name for f in fields(Seq2SeqTrainingArguments)}
+    shared_fields = {f.name for f in fields(ImitationConfig)} - trainer_fields
+    out = argparse.ArgumentParser(
+        prog=f"seqil train --algo {algo}",
+        usage=f"seqil train --algo {algo} [--config FILE] [OPTIONS]",
+        description=(config_class.__doc__ or "").strip().split("\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        add_help=False,
+    )
+    own = out.add_argument_group(f"{algo} options")
+    shared = out.add_argument_group("seqil options (every learner)")
+    trainer = out.add_argument_group(
+        "Trainer options (transformers' Seq2SeqTrainingArguments; some defaults are seqil's)"
+    )
+    for action in helper._actions:
+        if action.dest == "help":
+            continue
+        if action.dest in trainer_fields:
+            trainer._group_actions.append(action)
+        elif action.dest in shared_fields:
+            shared._group_actions.append(action)
+        else:
+            own._group_actions.append(action)
+    return out.format_help()
 
 
 def _parse_beams(text: str) -> list[int]:

@@ -23,6 +23,17 @@ def _check_local(name_or_path: str | os.PathLike) -> str:
     return text
 
 
+def _hub_hint(target: str) -> str:
+    """For a hub name that failed to load with the hub online: how to skip its retries."""
+    offline = os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in ("1", "true", "yes", "on")
+    if os.path.exists(target) or offline:
+        return ""
+    return (
+        " (without a network, set HF_HUB_OFFLINE=1: the hub's retries then stop at once and "
+        "only the local cache is read)"
+    )
+
+
 def load_model(name_or_path: str | os.PathLike, trust_remote_code: bool = False) -> PreTrainedModel:
     """``AutoModelForSeq2SeqLM.from_pretrained`` for a hub name or a ``save_pretrained`` folder.
 
@@ -44,7 +55,9 @@ def load_model(name_or_path: str | os.PathLike, trust_remote_code: bool = False)
     try:
         return AutoModelForSeq2SeqLM.from_pretrained(target, trust_remote_code=trust_remote_code)
     except (OSError, ValueError, KeyError) as error:
-        raise SeqilError(f"could not load a seq2seq model from {target!r}: {error}") from error
+        raise SeqilError(
+            f"could not load a seq2seq model from {target!r}: {error}{_hub_hint(target)}"
+        ) from error
 
 
 def load_tokenizer(
@@ -57,4 +70,6 @@ def load_tokenizer(
     try:
         return AutoTokenizer.from_pretrained(target, trust_remote_code=trust_remote_code)
     except (OSError, ValueError, KeyError) as error:
-        raise SeqilError(f"could not load a tokenizer from {target!r}: {error}") from error
+        raise SeqilError(
+            f"could not load a tokenizer from {target!r}: {error}{_hub_hint(target)}"
+        ) from error

@@ -128,3 +128,24 @@ def test_rollout_names_a_bad_episode_count(capsys: pytest.CaptureFixture[str]) -
     """`--episodes 0` used to say "metric 'bleu': no examples to score"."""
     assert main(["rollout", "--episodes", "0"]) == 2
     assert capsys.readouterr().err.strip() == "seqil: error: --episodes must be >= 1, got 0"
+
+
+def test_version(capsys: pytest.CaptureFixture[str]) -> None:
+    import seqil
+
+    with pytest.raises(SystemExit) as info:
+        main(["--version"])
+    assert info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"seqil {seqil.__version__}"
+
+
+def test_train_help_puts_the_learners_options_first(capsys: pytest.CaptureFixture[str]) -> None:
+    """It used to print ~700 lines of TrainingArguments with the seqil options last."""
+    assert main(["train", "--algo", "dagger", "--help"]) == 0
+    text = capsys.readouterr().out
+    headings = ["dagger options:", "seqil options (every learner):", "Trainer options ("]
+    where = [text.index(h) for h in headings]
+    assert where == sorted(where)
+    assert where[0] < text.index("--rounds ROUNDS") < where[1]
+    assert where[1] < text.index("--task TASK") < where[2] < text.index("--learning_rate")
+    assert "aggregation rounds N (default: 4)" in text
