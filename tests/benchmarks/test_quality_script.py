@@ -56,21 +56,29 @@ def test_ner_corpus_f1_from_per_sentence_counts(quality) -> None:
     assert quality.corpus_value("ner", scores) == pytest.approx(2 * 1 / (2 + 2))
 
 
-def test_summarisation_floor_is_a_random_extract_beside_lead_k(quality, tmp_path: Path) -> None:
-    """The trivial policies printed for summarisation: the random extract (the floor) and
-    lead-k (the reference), both k = the training summaries' mean length, scored by hand."""
+def _summarize_run(folder: Path, test_examples: int):
+    """The parts of a summarisation run folder the report reads (its config and tokenizer,
+    on the embedded sample): (task, training split, tokenizer)."""
     import json
 
-    from seqil.metrics import get_metric
-    from seqil.study.baselines import random_extract
     from seqil.tasks import get_task
 
     task = get_task("summarize")
     train = task.load(split="train")
     tokenizer = task.build_tokenizer(train.select(range(40)))
-    tokenizer.save_pretrained(tmp_path / "tokenizer")
-    config = {"task": "summarize", "data": None, "max_eval_examples": 10}
-    (tmp_path / "config.seqil.json").write_text(json.dumps(config), encoding="utf-8")
+    tokenizer.save_pretrained(folder / "tokenizer")
+    config = {"task": "summarize", "data": None, "max_eval_examples": test_examples}
+    (folder / "config.seqil.json").write_text(json.dumps(config), encoding="utf-8")
+    return task, train, tokenizer
+
+
+def test_summarisation_floor_is_a_random_extract_beside_lead_k(quality, tmp_path: Path) -> None:
+    """The trivial policies printed for summarisation: the random extract (the floor) and
+    lead-k (the reference), both k = the training summaries' mean length, scored by hand."""
+    from seqil.metrics import get_metric
+    from seqil.study.baselines import random_extract
+
+    task, train, _ = _summarize_run(tmp_path, test_examples=10)
     scores = quality.trivial_baselines("summarize", tmp_path)
     k = round(float(np.mean([len(r[0].split()) for r in train["references"]])))
     test = task.load(split="test").select(range(10))
@@ -100,14 +108,8 @@ def test_summarisation_degeneration_reads_the_predictions(quality, tmp_path: Pat
     import json
 
     from seqil.mdp.batching import strip_reference
-    from seqil.tasks import get_task
 
-    task = get_task("summarize")
-    train = task.load(split="train")
-    tokenizer = task.build_tokenizer(train.select(range(40)))
-    tokenizer.save_pretrained(tmp_path / "tokenizer")
-    config = {"task": "summarize", "data": None, "max_eval_examples": 2}
-    (tmp_path / "config.seqil.json").write_text(json.dumps(config), encoding="utf-8")
+    task, _, tokenizer = _summarize_run(tmp_path, test_examples=2)
     test = task.load(split="test").select(range(2))
     word = tokenizer.convert_ids_to_tokens(
         tokenizer(test["references"][0][0], add_special_tokens=False).input_ids[0]
