@@ -452,6 +452,11 @@ class RLObjective:
             )
         allowed = self._allowed(input_ids, tokens)
         picked, log_probs = masked_log_probs(outputs.logits, tokens, allowed)
+        if rl.sample_temperature != 1.0:
+            # The samples came from softmax(z / τ): the policy gradient is that policy's
+            # (softmax(z) would make it off-policy). The KL to a reference model stays on
+            # the model's own distribution.
+            picked, _ = masked_log_probs(outputs.logits / rl.sample_temperature, tokens, allowed)
         positions = torch.arange(tokens.shape[1], device=device)[None, :]
         live = positions < sample.lengths.to(device)[:, None]
         rl_positions = live

@@ -289,14 +289,21 @@ class TokenRLObjective:
         encoded: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, Any]:
         """(log π(a_t | s_t) [B, T] under the task mask, the model outputs); ``encoded``:
-        the encoder's states over ``input_ids``, when the caller has them."""
+        the encoder's states over ``input_ids``, when the caller has them.
+
+        π is the distribution the samples are drawn from, softmax(z / τ) with τ =
+        ``sample_temperature``: the REINFORCE gradient and AIRL's D = e^f / (e^f + π) need
+        the sampler's own probabilities (softmax(z) would make τ ≠ 1 off-policy)."""
         start = self._start_id(model)
         decoder = decoder_inputs(actions, start, self.prepared.pad_id)
         sources = source_arguments(input_ids, encoded)
         outputs = model(**sources, attention_mask=attention, decoder_input_ids=decoder)
         vocab = outputs.logits.shape[-1]
         allowed = state_masks(self.actions, input_ids, actions, actions.shape[1], vocab)
-        picked, _ = masked_log_probs(outputs.logits, actions, allowed.to(outputs.logits.device))
+        logits = outputs.logits
+        if self.config.sample_temperature != 1.0:
+            logits = logits / self.config.sample_temperature
+        picked, _ = masked_log_probs(logits, actions, allowed.to(logits.device))
         return picked, outputs
 
     def loss(

@@ -308,6 +308,30 @@ def test_rl_log_probs_are_those_of_the_sampling_policy(tmp_path, monkeypatch) ->
     )
 
 
+def test_tempered_samples_are_scored_under_the_tempered_policy(tmp_path, monkeypatch) -> None:
+    """--sample-temperature τ draws from softmax(z/τ): the policy-gradient term must use
+    that distribution's log-probabilities, not softmax(z)'s (off-policy, unweighted)."""
+    prepared, objective, batch = _objective(
+        "reinforce", tmp_path / "x", "--sample-temperature", "2", "--reward", "neg_oracle_loss"
+    )
+    spy = _Spy(monkeypatch)
+    objective.loss(prepared.model, dict(batch), batch["example_index"], 0)
+    (log_probs, _, mask), _ = spy.calls["policy_gradient_loss"][0]
+    (_, tokens, allowed), _ = spy.calls["masked_log_probs"][0]
+    model = prepared.model
+    start = torch.full((tokens.shape[0], 1), prepared.pad_id, dtype=torch.long)
+    model.eval()
+    with torch.no_grad():
+        logits = model(
+            input_ids=batch["input_ids"], attention_mask=batch["attention_mask"],
+            decoder_input_ids=torch.cat([start, tokens[:, :-1]], dim=1),
+        ).logits  # fmt: skip
+    tempered = masked_log_probs(logits / 2.0, tokens, allowed)[0]
+    untempered = masked_log_probs(logits, tokens, allowed)[0]
+    assert torch.allclose(log_probs.detach()[mask], tempered[mask], atol=1e-5)
+    assert not torch.allclose(log_probs.detach()[mask], untempered[mask], atol=1e-2)
+
+
 def test_mixer_forces_the_reference_prefix_and_its_xent_is_finite(tmp_path, monkeypatch):
     """MIXER (Ranzato et al. 2016): the first m − Δ tokens are the reference's and carry the
     plain teacher-forcing cross-entropy — finite even for a token the decoding mask forbids

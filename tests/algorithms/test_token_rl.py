@@ -237,3 +237,48 @@ def test_reward_model_round_trips_and_bad_options_are_clear(tmp_path: Path) -> N
     with pytest.raises(SeqilError, match="bc-cr needs bc_steps >= 1"):
         bc_class, _ = get_algorithm("bc-cr")
         parse_config(bc_class, ["--output-dir", str(tmp_path), "--bc-steps", "0"], algo="bc-cr")
+
+
+class CapturingReward(FixedReward):
+    """FixedReward that also keeps the policy batch it was updated on."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.policy: list[PairBatch] = []
+
+    def update(self, expert: PairBatch, policy: PairBatch) -> dict[str, float]:
+        self.policy.append(policy)
+        return super().update(expert, policy)
+
+
+def test_samples_are_scored_under_the_tempered_distribution_that_drew_them(
+    tmp_path: Path,
+) -> None:
+    """With --sample-temperature τ the samples come from softmax(z/τ); their log π (the
+    REINFORCE term, AIRL's π in D) used to be read from softmax(z): off-policy, unweighted."""
+    from seqil.algorithms.data import Collator
+    from seqil.algorithms.rl import masked_log_probs
+    from seqil.mdp.actions import state_masks
+
+    extra = ("--samples-per-source", "2", "--sample-temperature", "2")
+    config, prepared = _prepared("summarize", tmp_path, extra=extra)
+    model = prepared.model.train()
+    reward = CapturingReward()
+    objective = TokenRLObjective(prepared, config, reward, StateFeatures(model, prepared.pad_id))
+    batch = Collator(prepared.pad_id)(list(prepared.train.select(range(2))))
+    objective.loss(model, batch, None, 0)
+    policy = reward.policy[0]
+    tokens, live = policy.actions, policy.mask
+    model.eval()
+    start = torch.full_like(tokens[:, :1], prepared.pad_id)
+    logits = model(
+        input_ids=policy.input_ids, attention_mask=policy.attention_mask,
+        decoder_input_ids=torch.cat([start, tokens[:, :-1]], 1),
+    ).logits  # fmt: skip
+    allowed = state_masks(
+        prepared.action_mask(), policy.input_ids, tokens, tokens.shape[1], logits.shape[-1]
+    )
+    tempered, _ = masked_log_probs(logits / 2.0, tokens, allowed)
+    untempered, _ = masked_log_probs(logits, tokens, allowed)
+    assert torch.allclose(policy.log_probs[live], tempered[live], atol=1e-5)
+    assert not torch.allclose(policy.log_probs[live], untempered[live], atol=1e-2)
