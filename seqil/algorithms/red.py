@@ -20,21 +20,27 @@ paper's
 
 1 on a pair f̂ has memorised, towards 0 far from the expert's support.
 
+**Pre-fit, then frozen (Alg. 1).** Before the first RL step f̂ is fitted on the expert
+pairs of the training demonstrations, φ(s_t, y*_t) along every reference (computed once:
+the feature model is frozen), in shuffled Adam steps of ``red_prefit_batch`` pairs, for at
+most ``red_prefit_epochs`` epochs and stopped early once the mean error of the held-out
+tenth of the sentences falls by less than 1 % for 3 epochs. f̂ is then frozen: the RL
+optimises a fixed reward, as in the paper. The pre-fit's steps are counted apart from the
+policy's (``reward_prefit_steps`` in ``metrics.json``) and its held-out figures are logged
+(``reward_model/prefit_held_out_reward``: the reward of expert pairs from sentences f̂ never
+saw). ``red_prefit_epochs`` 0 keeps the online form, where f̂ takes ``reward_updates`` Adam
+steps on each RL step's expert pairs.
+
 σ: the paper picks it by hand so that the expert's pairs get rewards close to 1. Here
-``red_sigma`` fixes it by hand; unset, σ = 1 / (mean error on the expert pairs at the first
-update, before that update's step), frozen after. The untrained predictor's error e_0 is the
-scale of "no support": the expert pairs start at reward e^{−1} ≈ 0.37 and rise towards 1 as
-f̂ learns them (reward ≥ 0.9 once their error is below e_0 / 10), while pairs off the
-support keep a larger error and a lower reward. The predictor's generalisation lowers their
-error too — in the support test, 300 steps cut the error of the expert's pairs (and of
-unseen pairs near them) some thousand-fold and that of far pairs tenfold, rewards 1.00
-against 0.74 — so with this σ the rewards crowd towards 1 and the advantages shrink;
-``red_sigma`` (a hand-picked σ, as the paper's) or ``normalize_advantages`` counter that.
-A σ that tracked the current expert error instead would keep the expert's reward at e^{−1}
-and rescale the reward under the policy at every step; a frozen σ keeps r a fixed function
-of the error, as in the paper, where f̂ is trained before the RL and then fixed. (Here f̂
-keeps training on each RL step's expert pairs, ``reward_updates`` Adam steps per RL step:
-the same estimator reached online, since the expert's pairs do not move.)
+``red_sigma`` fixes it by hand; unset, σ = 1 / (the untrained predictor's mean error on the
+expert pairs), frozen after. That error e_0 is the scale of "no support": the expert pairs
+start at reward e^{−1} ≈ 0.37 and rise towards 1 as f̂ learns them (reward ≥ 0.9 once
+their error is below e_0 / 10), while pairs off the support keep a larger error and a lower
+reward. The predictor's generalisation lowers their error too — in the support test, 300
+steps cut the error of the expert's pairs (and of unseen pairs near them) some
+thousand-fold and that of far pairs tenfold, rewards 1.00 against 0.74 — so with this σ the
+rewards crowd towards 1 and the advantages shrink; ``red_sigma`` (a hand-picked σ, as the
+paper's) or ``normalize_advantages`` counter that.
 
 bc-red is red with ``bc_steps`` = 1: one teacher-forcing step after each RL step, in the
 same optimizer (``token_rl``, the schedule of ``bc_rl``).
@@ -63,6 +69,7 @@ from seqil.algorithms.token_rl import (
 from seqil.errors import SeqilError
 
 SIGMA_KEY = "sigma"
+PREFIT_KEY = "prefit_steps"  # -1: not pre-fitted (f̂ trains online)
 
 
 @dataclass
@@ -78,9 +85,21 @@ class REDConfig(TokenRLConfig):
     red_sigma: float | None = field(
         default=None,
         metadata={
-            "help": "σ of r = exp(−σ‖f̂ − f‖²); unset: 1 / the expert pairs' mean error at "
-            "the first update, frozen after"
+            "help": "σ of r = exp(−σ‖f̂ − f‖²); unset: 1 / the expert pairs' mean error "
+            "before f̂'s first step, frozen after"
         },
+    )
+    red_prefit_epochs: int = field(
+        default=30,
+        metadata={
+            "help": "at most this many epochs of f̂ over the training demonstrations' expert "
+            "pairs before the RL, then f̂ is frozen (Alg. 1); stopped early once the held-out "
+            "tenth of the sentences' error falls by < 1 % for 3 epochs. 0: no pre-fit, f̂ "
+            "learns online from each RL step's expert pairs (reward_updates steps)"
+        },
+    )
+    red_prefit_batch: int = field(
+        default=1024, metadata={"help": "expert pairs per pre-fit Adam step of f̂"}
     )
 
     def __post_init__(self) -> None:
@@ -90,6 +109,10 @@ class REDConfig(TokenRLConfig):
             math.isfinite(self.red_sigma) and self.red_sigma > 0
         ):
             raise SeqilError(f"red_sigma must be > 0 when set, got {self.red_sigma}")
+        if self.red_prefit_epochs < 0:
+            raise SeqilError(f"red_prefit_epochs must be >= 0, got {self.red_prefit_epochs}")
+        if self.red_prefit_batch < 1:
+            raise SeqilError(f"red_prefit_batch must be >= 1, got {self.red_prefit_batch}")
         super().__post_init__()
 
 
@@ -155,6 +178,8 @@ class RandomExpertDistillation(AdamReward):
             predictor = pair_mlp(pair_dim, hidden, output_dim)
         super().__init__({"target": target, "predictor": predictor}, learning_rate, device)
         self.sigma = None if sigma is None else float(sigma)
+        self.frozen = False  # set by prefit: f̂ is then a fixed reward (Alg. 1)
+        self.prefit_steps = 0
 
     @property
     def target(self) -> torch.nn.Module:
@@ -174,9 +199,65 @@ class RandomExpertDistillation(AdamReward):
                 target = self.target(pairs)
             return distillation_error(self.predictor(pairs), target)
 
+    def prefit(
+        self,
+        pairs: torch.Tensor,
+        held_out: torch.Tensor,
+        *,
+        epochs: int,
+        batch_size: int,
+        seed: int,
+        patience: int = 3,
+    ) -> dict[str, float]:
+        """Alg. 1's first line: fit f̂ to f on the expert's pairs, then freeze it.
+
+        ``pairs`` [N, pair_dim] are the training demonstrations' expert pairs and
+        ``held_out`` [M, pair_dim] those of sentences kept out of the fit; σ (unless fixed)
+        is 1 / the untrained predictor's mean error on ``pairs``. Epochs of shuffled Adam
+        steps stop after ``epochs`` or once the held-out mean error has fallen by less than
+        1 % for ``patience`` epochs. Returns the steps taken and the held-out figures.
+        """
+        if len(pairs) == 0 or len(held_out) == 0:
+            raise SeqilError("RED's pre-fit needs expert pairs to fit and to hold out")
+        generator = torch.Generator().manual_seed(int(seed))
+        with torch.no_grad():
+            start = float(self.errors(pairs).mean())
+            if self.sigma is None:
+                self.sigma = 1.0 / max(start, 1e-12)
+        best, stale, steps, done = math.inf, 0, 0, 0
+        while done < epochs:
+            done += 1
+            order = torch.randperm(len(pairs), generator=generator).to(pairs.device)
+            for chunk in order.split(batch_size):
+                loss = self.errors(pairs[chunk]).mean()
+                nan_guard(loss.detach(), "RED's predictor error")
+                self.step(loss)
+                steps += 1
+            with torch.no_grad():
+                held = float(self.errors(held_out).mean())
+            if held < 0.99 * best:
+                best, stale = held, 0
+            else:
+                stale += 1
+                if stale >= patience:
+                    break
+        self.frozen = True
+        self.prefit_steps = steps
+        with torch.no_grad():
+            held_error = self.errors(held_out)
+            fit_error = self.errors(pairs)
+        return {
+            "prefit_steps": float(steps),
+            "prefit_epochs": float(done),
+            "prefit_start_error": start,
+            "prefit_expert_reward": float(red_reward(fit_error, self.sigma).mean()),
+            "prefit_held_out_reward": float(red_reward(held_error, self.sigma).mean()),
+        }
+
     def update(self, expert: PairBatch, policy: PairBatch) -> dict[str, float]:
-        """One Adam step of f̂ towards f on the expert's pairs; ``policy`` is only measured.
-        The statistics are those of the networks before the step."""
+        """One Adam step of f̂ towards f on the expert's pairs (none once ``prefit`` has
+        frozen it); ``policy`` is only measured. The statistics are those of the networks
+        before the step."""
         error = self.errors(expert.pairs)
         loss = masked_mean(error, expert.mask)
         nan_guard(loss.detach(), "RED's predictor error")
@@ -194,7 +275,8 @@ class RandomExpertDistillation(AdamReward):
                 "reward": float(masked_mean(red_reward(policy_error, self.sigma), policy.mask)),
                 "sigma": self.sigma,
             }
-        self.step(loss)
+        if not self.frozen:
+            self.step(loss)
         return stats
 
     @torch.no_grad()
@@ -208,15 +290,62 @@ class RandomExpertDistillation(AdamReward):
     def state_dict(self) -> dict[str, torch.Tensor]:
         out = super().state_dict()
         out[SIGMA_KEY] = torch.tensor([math.nan if self.sigma is None else self.sigma])
+        out[PREFIT_KEY] = torch.tensor([float(self.prefit_steps) if self.frozen else -1.0])
         return out
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         state = dict(state)
         sigma = state.pop(SIGMA_KEY, None)
+        prefit = state.pop(PREFIT_KEY, None)
         super().load_state_dict(state)
         if sigma is not None:
             value = float(sigma.reshape(-1)[0])
             self.sigma = None if math.isnan(value) else value
+        if prefit is not None and float(prefit.reshape(-1)[0]) >= 0:
+            self.frozen, self.prefit_steps = True, int(float(prefit.reshape(-1)[0]))
+
+    def extra_metrics(self) -> dict[str, float]:
+        """What ``metrics.json`` adds: the pre-fit's gradient steps (every step counts)."""
+        return {"reward_prefit_steps": float(self.prefit_steps)}
+
+    def before_rl(self, prepared: Prepared, features: StateFeatures, config: Any) -> dict:
+        """Pre-fit f̂ on the training demonstrations (``red_prefit_epochs`` > 0), holding
+        every tenth sentence out for the stopping rule; called once, before the first RL
+        step of a fresh run (a resumed run reloads the frozen predictor instead)."""
+        epochs = int(getattr(config, "red_prefit_epochs", 0))
+        if epochs == 0:
+            return {}
+        pairs, held_out = expert_pairs(prepared, features, config.per_device_eval_batch_size)
+        return self.prefit(
+            pairs, held_out, epochs=epochs, batch_size=int(config.red_prefit_batch),
+            seed=int(config.seed),
+        )  # fmt: skip
+
+
+@torch.no_grad()
+def expert_pairs(
+    prepared: Prepared, features: StateFeatures, batch_size: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(pairs to fit, held-out pairs) [N, pair_dim]: φ(s_t, y*_t) along every training
+    reference, computed once with the frozen feature model (they never change); the
+    sentences with index ≡ 9 (mod 10) are held out."""
+    from seqil.mdp.batching import pad_batch
+
+    device = next(features.model.parameters()).device
+    fit, held = [], []
+    rows = prepared.train
+    for begin in range(0, len(rows), batch_size):
+        chunk = rows[begin : begin + batch_size]
+        input_ids = pad_batch(chunk["input_ids"], prepared.pad_id).to(device)
+        labels = pad_batch(chunk["labels"], prepared.pad_id).to(device)
+        lengths = torch.tensor([len(x) for x in chunk["labels"]], device=device)
+        mask = torch.arange(labels.shape[1], device=device)[None, :] < lengths[:, None]
+        states = features.states(input_ids, (input_ids != prepared.pad_id).long(), labels)
+        pairs = features.pairs(states, labels).float()
+        for i in range(len(lengths)):
+            (held if (begin + i) % 10 == 9 else fit).append(pairs[i][mask[i]])
+    empty = torch.zeros((0, features.pair_dim), device=device)
+    return (torch.cat(fit) if fit else empty), (torch.cat(held) if held else empty)
 
 
 def make_reward_model(
@@ -244,6 +373,7 @@ __all__ = [
     "REDConfig",
     "RandomExpertDistillation",
     "distillation_error",
+    "expert_pairs",
     "make_reward_model",
     "red_reward",
     "train",

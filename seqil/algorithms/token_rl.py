@@ -580,9 +580,16 @@ def train_token_rl(config: TokenRLConfig, make_reward_model: RewardModelFactory)
     checkpoint = last_checkpoint(config.output_dir) if config.resume else None
     if checkpoint is not None:
         load_checkpoint_state(objective, checkpoint)
+    elif callable(getattr(reward_model, "before_rl", None)):
+        # A reward fitted before the RL (RED's predictor, Alg. 1): its figures are logged.
+        fitted = reward_model.before_rl(prepared, features, config)
+        if fitted:
+            print({f"reward_model/{k}": round(v, 6) for k, v in fitted.items()}, flush=True)
     result = trainer.train(resume_from_checkpoint=checkpoint)
     rewards = [h["reward"] for h in trainer.state.log_history if "reward" in h]
     extra = {"final_reward": float(rewards[-1])} if rewards else {}
+    if callable(getattr(reward_model, "extra_metrics", None)):
+        extra.update(reward_model.extra_metrics())
     metrics = finish_run(prepared, result.global_step, extra)
     from seqil.algorithms.distributed import is_main
 

@@ -177,6 +177,9 @@ def test_train_and_evaluate_through_the_cli(tmp_path: Path, capsys) -> None:
     assert math.isfinite(float(state["sigma"][0])) and float(state["sigma"][0]) > 0
     assert json.loads((out / "reward_model.json").read_text())["algo"] == "bc-red"
     assert json.loads((out / "config.seqil.json").read_text())["algo"] == "bc-red"
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["reward_prefit_steps"] > 0 and metrics["train_steps"] == 4  # counted apart
+    assert "'reward_model/prefit_held_out_reward'" in logged
 
     config = parse_config(BCREDConfig, ["--output-dir", str(tmp_path / "unused"), *TINY])
     start = prepare(config).model.state_dict()
@@ -192,8 +195,9 @@ def test_train_and_evaluate_through_the_cli(tmp_path: Path, capsys) -> None:
 
 
 def test_a_killed_red_run_resumes_with_its_sigma_and_predictor(tmp_path: Path, monkeypatch) -> None:
-    """Checkpoint at step 2, killed at step 3; --resume continues from checkpoint-2 with its
-    networks, Adam state and σ — σ is not set again from the half-trained predictor."""
+    """Online RED (no pre-fit): checkpoint at step 2, killed at step 3; --resume continues
+    from checkpoint-2 with its networks, Adam state and σ — σ is not set again from the
+    half-trained predictor."""
     from safetensors.torch import load_file
 
     from seqil.algorithms import token_rl
@@ -206,7 +210,9 @@ def test_a_killed_red_run_resumes_with_its_sigma_and_predictor(tmp_path: Path, m
             return control
 
     out = tmp_path / "run"
-    args = ["--output-dir", str(out), *TINY, "--save-strategy", "steps", "--save-steps", "2"]
+    # The online form (no pre-fit): f̂ steps with the RL, so its Adam state must resume.
+    args = ["--output-dir", str(out), *TINY, "--save-strategy", "steps", "--save-steps", "2",
+            "--red-prefit-epochs", "0"]  # fmt: skip
     with monkeypatch.context() as patch:
         patch.setattr(token_rl, "RewardModelCheckpoint", KilledAtStep3)
         assert main(["train", "--algo", "red", *args]) == 130
@@ -220,3 +226,42 @@ def test_a_killed_red_run_resumes_with_its_sigma_and_predictor(tmp_path: Path, m
     assert float(final["adam.6.step"]) == 4.0
     assert torch.equal(final["target.0.weight"], saved["target.0.weight"])  # f never trains
     assert not torch.equal(final["predictor.0.weight"], saved["predictor.0.weight"])
+
+
+def test_the_predictor_is_fitted_before_the_rl_and_frozen(tmp_path: Path) -> None:
+    """Wang et al. Alg. 1: f̂ is fitted on all of τ_E, then the RL uses that fixed reward.
+    f̂ used to take one Adam step per RL step on that batch's pairs only, so unseen training
+    sentences' expert pairs scored 0.59 after one update where a fitted predictor gives ≈ 1."""
+    from seqil.algorithms.features import StateFeatures
+    from seqil.algorithms.red import expert_pairs, make_reward_model
+    from seqil.algorithms.setup import prepare
+    from seqil.algorithms.token_rl import PairBatch
+
+    args = ["--task", "descramble", "--max-train-examples", "200", "--seed", "0",
+            "--output-dir", str(tmp_path / "red")]  # fmt: skip
+    config = parse_config(REDConfig, args)
+    prepared = prepare(config)
+    features = StateFeatures(prepared.model, prepared.pad_id)
+    reward = make_reward_model(prepared, config, features)
+    fitted = reward.before_rl(prepared, features, config)
+    assert reward.frozen and fitted["prefit_steps"] == reward.prefit_steps > 0
+    assert reward.extra_metrics() == {"reward_prefit_steps": float(reward.prefit_steps)}
+    # The held-out sentences (every tenth) were never fitted: "unseen" expert pairs.
+    _, held_out = expert_pairs(prepared, features, 64)
+    with torch.no_grad():
+        unseen = red_reward(reward.errors(held_out), reward.sigma)
+    assert float(unseen.mean()) >= 0.9
+    assert fitted["prefit_held_out_reward"] == pytest.approx(float(unseen.mean()), rel=1e-5)
+    # Frozen: an RL step's update measures but no longer moves f̂.
+    batch = PairBatch(
+        input_ids=torch.zeros((1, 1), dtype=torch.long), attention_mask=torch.ones((1, 1)),
+        actions=torch.zeros((1, 4), dtype=torch.long), mask=torch.ones((1, 4), dtype=torch.bool),
+        states=torch.zeros((1, 5, 0)), pairs=held_out[:4][None], log_probs=None,
+    )  # fmt: skip
+    before = {k: v.clone() for k, v in reward.predictor.state_dict().items()}
+    reward.update(batch, batch)
+    assert all(torch.equal(before[k], v) for k, v in reward.predictor.state_dict().items())
+    # The saved state says it is frozen, and how many steps the fit took.
+    other = make_reward_model(prepared, config, features)
+    other.load_state_dict(reward.state_dict())
+    assert other.frozen and other.prefit_steps == reward.prefit_steps
