@@ -34,12 +34,13 @@ learners:
   - bc
   - {name: knn, init: bc}
   - {name: lwl, init: bc}
-  - {name: cr, options: {samples_per_source: 2}}
-  - {name: bc-cr, options: {samples_per_source: 2}}
-  - {name: gail, options: {samples_per_source: 2}}
-  - {name: bc-gail, options: {samples_per_source: 2}}
-  - {name: airl, options: {samples_per_source: 2}}
-  - {name: bc-airl, options: {samples_per_source: 2}}
-  - {name: red, options: {samples_per_source: 2}}
-  - {name: bc-red, options: {samples_per_source: 2}}
-  - {name: dril, options: {samples_per_source: 2, ensemble_size: 3, ensemble_epochs: 0.5}}
+  # The reward learners start from the same seed's BC cell, as in the talk (studies/talk.yaml).
+  - {name: cr, init: bc, options: {samples_per_source: 2}}
+  - {name: bc-cr, init: bc, options: {samples_per_source: 2}}
+  - {name: gail, init: bc, options: {samples_per_source: 2}}
+  - {name: bc-gail, init: bc, options: {samples_per_source: 2}}
+  - {name: airl, init: bc, options: {samples_per_source: 2}}
+  - {name: bc-airl, init: bc, options: {samples_per_source: 2}}
+  - {name: red, init: bc, options: {samples_per_source: 2}}
+  - {name: bc-red, init: bc, options: {samples_per_source: 2}}
+  - {name: dril, init: bc, options: {samples_per_source: 2, ensemble_size: 3, ensemble_epochs: 0.5}}

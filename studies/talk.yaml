@@ -47,16 +47,19 @@ tasks:
     options: {max_steps: 1500, learning_rate: 0.002}
 learners:
   - bc
-  # The lazy learners store (state feature, expert action) pairs; their features come from
-  # a frozen BC policy, here the same seed's BC cell.
+  # Every other learner starts from the same seed's BC cell, as in the talk (its DRIL slide
+  # lists "a policy trained by behaviour cloning" among the inputs, and the DRIL authors'
+  # code loads BC weights first): the lazy learners read their (state feature, expert
+  # action) pairs from that frozen policy, the reward learners' features and policy start
+  # there. The cell's steps column counts the init's steps (init_steps) too.
   - {name: knn, init: bc}
   - {name: lwl, init: bc}
-  - cr
-  - bc-cr
-  - gail
-  - bc-gail
-  - airl
-  - bc-airl
-  - red
-  - bc-red
-  - dril
+  - {name: cr, init: bc}
+  - {name: bc-cr, init: bc}
+  - {name: gail, init: bc}
+  - {name: bc-gail, init: bc}
+  - {name: airl, init: bc}
+  - {name: bc-airl, init: bc}
+  - {name: red, init: bc}
+  - {name: bc-red, init: bc}
+  - {name: dril, init: bc}

@@ -264,14 +264,20 @@ class EnsembleDisagreement:
         quantile: float,
         start_id: int,
         pad_id: int,
+        ensemble_steps: int = 0,
     ) -> None:
         if len(members) < 2:
             raise SeqilError(f"DRIL needs >= 2 ensemble members, got {len(members)}")
+        self.ensemble_steps = int(ensemble_steps)
         self.members = [m.eval().requires_grad_(False) for m in members]
         self.task_actions = task_actions
         self.threshold, self.quantile = float(threshold), float(quantile)
         self.start_id, self.pad_id = int(start_id), int(pad_id)
         self._cached: tuple[PairBatch, torch.Tensor] | None = None
+
+    def extra_metrics(self) -> dict[str, float]:
+        """What ``metrics.json`` adds: the members' BC steps (every step counts)."""
+        return {"ensemble_steps": float(self.ensemble_steps)}
 
     def variances(self, *batches: PairBatch) -> list[torch.Tensor]:
         """C_U [B_i, T_i] of each batch's pairs (0 where its mask is off), from one forward
@@ -508,8 +514,11 @@ def _say(message: str) -> None:
         print(f"dril: {message}", file=sys.stderr, flush=True)
 
 
-def build_ensemble(prepared: Prepared, config: DRILConfig) -> tuple[list[torch.nn.Module], float]:
-    """The E members (trained, or loaded from a resumed run's ``ensemble/``) and q."""
+def build_ensemble(
+    prepared: Prepared, config: DRILConfig
+) -> tuple[list[torch.nn.Module], float, int]:
+    """The E members (trained, or loaded from a resumed run's ``ensemble/``), q, and the
+    members' gradient steps in all (from the manifest for loaded ones)."""
     from seqil.algorithms.distributed import barrier
 
     root = ensemble_dir(config.output_dir)
@@ -561,14 +570,15 @@ def build_ensemble(prepared: Prepared, config: DRILConfig) -> tuple[list[torch.n
         )
     _write_manifest(path, manifest)
     barrier()
-    return members, threshold
+    steps = sum(int(records[i].get("steps") or 0) for i in range(config.ensemble_size))
+    return members, threshold, steps
 
 
 def make_reward_model(
     prepared: Prepared, config: DRILConfig, features: StateFeatures
 ) -> EnsembleDisagreement:
     """Train (or load) the ensemble and set q; the factory ``train_token_rl`` calls."""
-    members, threshold = build_ensemble(prepared, config)
+    members, threshold, steps = build_ensemble(prepared, config)
     return EnsembleDisagreement(
         members,
         prepared.action_mask(),
@@ -576,6 +586,7 @@ def make_reward_model(
         config.dril_quantile,
         start_id=features.start_id,
         pad_id=prepared.pad_id,
+        ensemble_steps=steps,
     )
 
 

@@ -13,6 +13,7 @@ See docs/design.md §4.1, §4.2.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -209,6 +210,31 @@ def decode_and_score(prepared: Prepared, dataset: Any = None, raw: Any = None) -
     return evaluate_policy(prepared, dataset, raw)[0]
 
 
+# Gradient steps a run spends besides its policy's own (``train_steps``): every one counts
+# in a comparison at equal steps. ``init_steps`` are the steps of the run it started from.
+OTHER_STEP_KEYS = ("init_steps", "ensemble_steps", "reward_prefit_steps")
+
+
+def step_totals(config: Any, metrics: dict[str, float]) -> dict[str, float]:
+    """``init_steps`` (the ``total_steps`` of the seqil run ``--model`` names, when it is
+    one) and ``total_steps``: the policy's steps plus every other step that went into it
+    (the init, DRIL's ensemble, RED's pre-fit)."""
+    out: dict[str, float] = {}
+    model = getattr(config, "model", None)
+    if model and (Path(model) / "metrics.json").is_file():
+        import json
+
+        start = json.loads((Path(model) / "metrics.json").read_text(encoding="utf-8"))
+        steps = start.get("total_steps", start.get("train_steps"))
+        if isinstance(steps, (int, float)):
+            out["init_steps"] = float(steps)
+    merged = {**metrics, **out}
+    out["total_steps"] = float(metrics["train_steps"]) + sum(
+        float(merged.get(key) or 0.0) for key in OTHER_STEP_KEYS
+    )
+    return out
+
+
 def finish_run(
     prepared: Prepared, train_steps: int, extra: dict[str, float] | None = None
 ) -> dict[str, float]:
@@ -218,6 +244,7 @@ def finish_run(
     metrics, records = evaluate_policy(prepared)
     metrics["train_steps"] = float(train_steps)
     metrics.update(extra or {})
+    metrics.update(step_totals(prepared.config, metrics))
     if is_main():  # under DDP every rank evaluates the same policy; rank 0 saves
         out = save_run(prepared, prepared.config.output_dir, metrics, records)
         if getattr(prepared.config, "push_to_hub", False):

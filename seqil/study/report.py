@@ -246,6 +246,9 @@ def _condition(
                     "raw_mean": float(np.mean(raw)),
                     "raw_std": float(np.std(raw, ddof=1)) if len(raw) > 1 else 0.0,
                     "train_steps": _mean([s.get("train_steps") for s in scores]),
+                    "total_steps": _mean(
+                        [s.get("total_steps", s.get("train_steps")) for s in scores]
+                    ),
                     "tf_error": _mean([e.get("tf_error") for e in errors]),
                     "fr_error": _mean([e.get("fr_error") for e in errors]),
                     "error_gap": _mean([e.get("error_gap") for e in errors]),
@@ -499,7 +502,7 @@ def _condition_markdown(
     for task in tasks:
         lines += [f"### {task['name']} ({task['metric']})", "",
                   "| learner | seeds | raw mean ± std | normalised mean | median | IQM | "
-                  "optimality gap | steps | TF / FR error |",
+                  "optimality gap | steps (all / policy) | TF / FR error |",
                   "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for row in task["learners"]:
             if not row["seeds"]:
@@ -510,7 +513,8 @@ def _condition_markdown(
                 f"| {row['name']} | {len(row['seeds'])} | {row['raw_mean']:.4g} ± "
                 f"{row['raw_std']:.2g} | {_ci(stats['mean'])} | {_ci(stats['median'])} | "
                 f"{_ci(stats['iqm'])} | {_ci(stats['optimality_gap'])} | "
-                f"{_num(row['train_steps'], 5)} | {_num(row['tf_error'], 3)} / "
+                f"{_num(row['total_steps'], 5)} / {_num(row['train_steps'], 5)} | "
+                f"{_num(row['tf_error'], 3)} / "
                 f"{_num(row['fr_error'], 3)} |"
             )
         if task["tokenizer_mismatch"]:

@@ -395,6 +395,7 @@ def run_cell(spec: dict[str, Any]) -> dict[str, Any]:
     import torch
     from transformers.utils import logging as hf_logging
 
+    from seqil.algorithms.trainer import OTHER_STEP_KEYS
     from seqil.evaluation import run_evaluation
 
     torch.set_num_threads(int(spec.get("threads") or 1))
@@ -421,6 +422,10 @@ def run_cell(spec: dict[str, Any]) -> dict[str, Any]:
         "errors": report.get("errors", {}),
         "examples": report.get("examples"),
         "train_steps": trained.get("train_steps"),
+        # Every gradient step that went into the cell: its init's, DRIL's ensemble's,
+        # RED's pre-fit's (seqil.algorithms.trainer.step_totals).
+        "total_steps": trained.get("total_steps", trained.get("train_steps")),
+        **{key: trained[key] for key in OTHER_STEP_KEYS if key in trained},
         "train_seconds": train_seconds,
         "eval_seconds": time.perf_counter() - started,
         "tokenizer_digest": tokenizer_digest(run),

@@ -223,6 +223,10 @@ def test_train_evaluate_and_resume_through_the_cli(tmp_path: Path, capsys, monke
     assert manifest["seeds"] == [member_seeds(0, 0), member_seeds(0, 1)]
     assert [m["finished"] for m in manifest["members"]] == [True, True]
     assert all(m["steps"] == 2 for m in manifest["members"])  # 16 resampled rows, batch 8
+    # Every step counts: the ensemble's 2 × 2 BC steps are reported beside the policy's.
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["ensemble_steps"] == 4
+    assert metrics["total_steps"] == metrics["train_steps"] + 4
     members = _members(out)
     assert set(members) == {"member-0", "member-1"}
     assert any(  # fresh initialisations, different resamples: different members
@@ -320,6 +324,8 @@ def test_a_killed_dril_run_resumes_without_retraining_its_ensemble(
 
     monkeypatch.setattr(dril, "train_member", refuse)
     assert main(["train", "--algo", "dril", *args, "--resume", "true"]) == 0
-    assert json.loads((out / "metrics.json").read_text())["train_steps"] == 4
+    resumed = json.loads((out / "metrics.json").read_text())
+    assert resumed["train_steps"] == 4
+    assert resumed["ensemble_steps"] == 4  # the loaded members' steps, from the manifest
     final = load_file(str(out / token_rl.REWARD_MODEL_FILE))
     assert torch.equal(final["threshold"], saved["threshold"])

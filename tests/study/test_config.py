@@ -113,7 +113,12 @@ def test_the_shipped_talk_grid() -> None:
     # Equal steps within each task: the budget is the task's, no learner overrides it.
     assert all("max_steps" in t.options for t in config.tasks)
     assert not any("max_steps" in learner.options for learner in config.learners)
-    assert {lr.name: lr.init for lr in config.learners if lr.init} == {"knn": "bc", "lwl": "bc"}
+    # The talk's setting: every learner but BC starts from the same seed's BC cell.
+    assert {lr.name: lr.init for lr in config.learners if lr.name != "bc"} == {
+        name: "bc" for name in TALK_LEARNERS if name != "bc"
+    }
+    reduced = load_study(ROOT / "studies" / "ner-reduced.yaml")
+    assert all(lr.init == "bc" for lr in reduced.learners if lr.name != "bc")
     for task in config.tasks:
         if task.data:
             for part in task.data.split(","):
