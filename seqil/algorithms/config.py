@@ -251,15 +251,7 @@ def parse_config(
             raise SeqilError(f"{yaml_file}: expected a mapping of config fields at the top")
         defaults.update(loaded)
     defaults.update(overrides)
-    known = {f.name for f in fields(config_class)}
-    unknown = sorted(set(defaults) - known)
-    if unknown:
-        where = yaml_file or "overrides"
-        raise SeqilError(
-            f"{where}: unknown config field(s) {', '.join(unknown)} for {config_class.__name__}"
-        )
-    for key in list(defaults):
-        defaults[key] = _checked_value(parser, key, defaults[key], yaml_file)
+    defaults = check_values(parser, config_class, defaults, yaml_file or "overrides")
 
     def refuse(message: str) -> None:
         # argparse would print the whole usage (hundreds of Trainer options) above this.
@@ -278,6 +270,21 @@ def parse_config(
 
 # YAML reads these unquoted words as booleans, which a string or choice field never wants.
 _YAML_BOOLEAN_HINT = " (YAML reads an unquoted yes / no / on / off as a boolean: quote it)"
+
+
+def check_values(
+    parser: HfArgumentParser, config_class: type, values: dict[str, Any], where: str
+) -> dict[str, Any]:
+    """``values`` (config fields from YAML, overrides or a study's options) checked against
+    ``config_class``: unknown field names, then each value against the command line's own
+    type; returns them converted. Errors name ``where`` and the field."""
+    known = {f.name for f in fields(config_class)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise SeqilError(
+            f"{where}: unknown config field(s) {', '.join(unknown)} for {config_class.__name__}"
+        )
+    return {key: _checked_value(parser, key, value, where) for key, value in values.items()}
 
 
 # Fields the Trainer takes as a list from Python though its command line takes one string.

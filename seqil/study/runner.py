@@ -174,7 +174,7 @@ def plan(config: StudyConfig, *, check: bool = True) -> list[Cell]:
                             seed=seed,
                             fraction=fraction,
                             directory=directory / f"seed-{seed}",
-                            config_file=recipe_path(task, learner),
+                            config_file=recipe_path(task, learner, config.path),
                             options=options,
                             init_dir=init_dir,
                             name=str((directory / f"seed-{seed}").relative_to(out)),
@@ -183,11 +183,22 @@ def plan(config: StudyConfig, *, check: bool = True) -> list[Cell]:
     return cells
 
 
-def recipe_path(task: TaskSpec, learner: LearnerSpec) -> str:
-    """The learner's YAML recipe for a task: ``<config_dir>/<algo>.yaml`` unless set."""
+def recipe_path(task: TaskSpec, learner: LearnerSpec, study_path: str | None = None) -> str:
+    """The learner's YAML recipe for a task: ``<config_dir>/<algo>.yaml`` unless set.
+
+    A relative recipe that is not found from the working directory is looked for from the
+    study file's folder and each folder above it (the project a study file ships in, e.g.
+    ``studies/talk.yaml`` beside ``tasks/``), so a study runs from outside its checkout."""
     if learner.config is None:
-        return str(Path(task.config_dir) / f"{learner.algo}.yaml")
-    return learner.config.format(task=task.task, config_dir=task.config_dir)
+        recipe = str(Path(task.config_dir) / f"{learner.algo}.yaml")
+    else:
+        recipe = learner.config.format(task=task.task, config_dir=task.config_dir)
+    if Path(recipe).is_absolute() or Path(recipe).is_file() or study_path is None:
+        return recipe
+    for folder in Path(study_path).resolve().parents:
+        if (folder / recipe).is_file():
+            return str(folder / recipe)
+    return recipe
 
 
 def train_size(task: TaskSpec) -> int:
@@ -203,7 +214,10 @@ def train_size(task: TaskSpec) -> int:
 
 
 def _check_runnable(config: StudyConfig) -> None:
-    from seqil.algorithms import list_algorithms
+    from transformers import HfArgumentParser
+
+    from seqil.algorithms import get_algorithm, list_algorithms
+    from seqil.algorithms.config import check_values
 
     known = set(list_algorithms())
     problems = []
@@ -212,10 +226,24 @@ def _check_runnable(config: StudyConfig) -> None:
             problems.append(f"learner {learner.name}: no learner {learner.algo!r} is registered "
                             f"(seqil train --algo; known: {', '.join(sorted(known))})")  # fmt: skip
             continue
+        config_class, _ = get_algorithm(learner.algo)
+        parser = HfArgumentParser(config_class)
         for task in config.tasks:
-            recipe = recipe_path(task, learner)
+            where = f"learner {learner.name}, task {task.name}"
+            recipe = recipe_path(task, learner, config.path)
             if not Path(recipe).is_file():
-                problems.append(f"learner {learner.name}, task {task.name}: no recipe {recipe}")
+                study_dir = Path(config.path).resolve().parent if config.path else None
+                looked = f" (looked from {Path.cwd()}" + (
+                    f" and from {study_dir} and the folders above it)" if study_dir else ")"
+                )
+                problems.append(f"{where}: no recipe {recipe}{looked}")
+            # Each cell's options, checked as seqil train would check them: a misspelt
+            # field or a wrong type fails here, not in every cell at run time.
+            options = {**config.options, **task.options, **learner.options}
+            try:
+                check_values(parser, config_class, options, where)
+            except SeqilError as error:
+                problems.append(str(error))
     if problems:
         raise SeqilError(
             f"{config.path}: the study cannot run every cell:\n  " + "\n  ".join(problems)

@@ -87,6 +87,34 @@ def test_plan_checks_learners_and_recipes(tmp_path: Path) -> None:
     plan(study(tmp_path, learners=["bc", "dagger"]))  # both recipes ship
 
 
+def test_plan_checks_every_cells_options_against_its_learner(tmp_path: Path) -> None:
+    """`options: {max_stepz: 3}` used to pass the dry run, then fail in every cell."""
+    config = study(tmp_path, options={"max_stepz": 3})
+    with pytest.raises(SeqilError) as error:
+        plan(config)
+    message = str(error.value)
+    assert "learner bc, task descramble: unknown config field(s) max_stepz for BCConfig" in message
+    assert "learner knn, task ner: unknown config field(s) max_stepz" in message
+    bad_type = study(tmp_path, learners=[{"name": "dagger", "options": {"rounds": 2.5}}])
+    with pytest.raises(SeqilError, match="learner dagger, task ner: rounds: expected an integer"):
+        plan(bad_type)
+
+
+def test_recipes_resolve_from_the_study_files_project(tmp_path: Path, monkeypatch) -> None:
+    """A study file run from outside the checkout used to find no tasks/<task>/configs."""
+    raw = {
+        "output_dir": str(tmp_path / "out"),
+        "tasks": {"descramble": {}},
+        "learners": ["bc"],
+        "seeds": [0],
+    }
+    monkeypatch.chdir(tmp_path)
+    cells = plan(parse_study(raw, source=str(ROOT / "studies" / "tiny.yaml")))
+    assert cells[0].config_file == str(ROOT / "tasks" / "descramble" / "configs" / "bc.yaml")
+    with pytest.raises(SeqilError, match=rf"no recipe .*looked from {tmp_path}"):
+        plan(parse_study(raw, source=str(tmp_path / "elsewhere.yaml")))
+
+
 def fake_runner(monkeypatch, fail: set[str] = frozenset()):
     """Replace the cell process: write a score.json (or fail) and record the order."""
     events: list[tuple[str, str]] = []
