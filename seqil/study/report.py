@@ -40,6 +40,10 @@ from seqil.study.config import StudyConfig
 REPORT_FORMAT = "seqil.study_report"
 REPORT_VERSION = 1
 STATISTICS = ("mean", "median", "iqm", "optimality_gap")
+# Below these counts a statistic is not what its name says: an IQM of < 4 runs trims
+# nothing (it is their mean), and a bootstrap over < 5 seeds is too narrow to stand alone.
+IQM_MIN_RUNS = 4
+FEW_SEEDS = 5
 LABELS = {"mean": "Mean", "median": "Median", "iqm": "IQM", "optimality_gap": "Optimality gap"}
 
 
@@ -259,6 +263,9 @@ def _condition(
                         per_task=True,
                         seed=_seed_for(seed0, fraction, task.name, learner.name),
                     ),  # fmt: skip
+                    # A percentile bootstrap over < 5 seeds undercovers (about 76 % at 3
+                    # seeds): the t interval over seeds is printed beside it.
+                    "t_interval": t_interval(norm) if len(norm) < FEW_SEEDS else None,
                 }
             )
         bc = next((row for row in entry["learners"] if row["name"] == "bc" and row["seeds"]), None)
@@ -294,6 +301,10 @@ def _condition(
                 "seeds": seeds_used[name],
                 "stats": interval_estimates(
                     matrix, reps=reps, seed=_seed_for(seed0, fraction, "aggregate", name)
+                ),
+                # Per seed, the mean over tasks; its t interval over seeds (< 5 seeds).
+                "t_interval": (
+                    t_interval(matrix.mean(axis=1)) if len(matrix) < FEW_SEEDS else None
                 ),
             }
             for name, matrix in matrices.items()
@@ -361,13 +372,24 @@ def _gap_interval(bc: dict[str, Any]) -> dict[str, Any] | None:
         return None
     out: dict[str, Any] = {"mean": float(np.mean(gaps)), "low": None, "high": None,
                            "beyond_noise": None}  # fmt: skip
-    if len(gaps) > 1:
-        from scipy import stats
-
-        half = stats.t.ppf(0.975, len(gaps) - 1) * np.std(gaps, ddof=1) / math.sqrt(len(gaps))
-        out.update(low=out["mean"] - half, high=out["mean"] + half,
-                   beyond_noise=bool(out["mean"] - half > 0))  # fmt: skip
+    interval = t_interval(gaps)
+    if interval is not None:
+        out.update(low=interval[0], high=interval[1], beyond_noise=bool(interval[0] > 0))
     return out
+
+
+def t_interval(values: Sequence[float]) -> tuple[float, float] | None:
+    """The two-sided 95 % Student-t interval of the mean of ``values`` (runs over seeds):
+    mean ± t_{0.975, n−1} · s / √n; None for fewer than 2 values."""
+    values = [float(v) for v in values]
+    if len(values) < 2:
+        return None
+    from scipy import stats
+
+    mean = float(np.mean(values))
+    half = float(stats.t.ppf(0.975, len(values) - 1) * np.std(values, ddof=1))
+    half /= math.sqrt(len(values))
+    return mean - half, mean + half
 
 
 def _mean(values: Sequence[Any]) -> float | None:
@@ -394,6 +416,19 @@ def _ci(stat: dict[str, float] | None) -> str:
     if not stat:
         return "—"
     return f"{stat['point']:.3f} [{stat['low']:.3f}, {stat['high']:.3f}]"
+
+
+def _t_text(interval: Sequence[float] | None) -> str:
+    """`` · t [lo, hi]``: the t interval over seeds, shown beside a few-seed bootstrap."""
+    return "" if interval is None else f" · t [{interval[0]:.3f}, {interval[1]:.3f}]"
+
+
+def _iqm_text(stats: dict[str, Any], runs: int) -> str:
+    """The IQM cell, or what it is when it cannot be one: over < 4 runs a task's IQM trims
+    nothing and is the mean of the runs."""
+    if runs < IQM_MIN_RUNS:
+        return f"= mean ({runs} runs < {IQM_MIN_RUNS}: nothing to trim)"
+    return _ci(stats["iqm"])
 
 
 def _num(value: Any, digits: int = 4) -> str:
@@ -511,8 +546,9 @@ def _condition_markdown(
             stats = row["stats"]
             lines.append(
                 f"| {row['name']} | {len(row['seeds'])} | {row['raw_mean']:.4g} ± "
-                f"{row['raw_std']:.2g} | {_ci(stats['mean'])} | {_ci(stats['median'])} | "
-                f"{_ci(stats['iqm'])} | {_ci(stats['optimality_gap'])} | "
+                f"{row['raw_std']:.2g} | {_ci(stats['mean'])}{_t_text(row.get('t_interval'))} | "
+                f"{_ci(stats['median'])} | {_iqm_text(stats, len(row['seeds']))} | "
+                f"{_ci(stats['optimality_gap'])} | "
                 f"{_num(row['total_steps'], 5)} / {_num(row['train_steps'], 5)} | "
                 f"{_num(row['tf_error'], 3)} / "
                 f"{_num(row['fr_error'], 3)} |"
@@ -532,8 +568,10 @@ def _condition_markdown(
     for row in aggregate["learners"]:
         s = row["stats"]
         lines.append(
-            f"| {row['name']} | {len(row['seeds'])} | {_ci(s['mean'])} | "
-            f"{_ci(s['median'])} | {_ci(s['iqm'])} | {_ci(s['optimality_gap'])} |"
+            f"| {row['name']} | {len(row['seeds'])} | {_ci(s['mean'])}"
+            f"{_t_text(row.get('t_interval'))} | {_ci(s['median'])} | "
+            f"{_iqm_text(s, len(row['seeds']) * len(aggregate['tasks']))} | "
+            f"{_ci(s['optimality_gap'])} |"
         )
     for name, why in aggregate["excluded"].items():
         lines.append(f"| {name} | left out: {why} | | | | |")

@@ -168,6 +168,47 @@ def test_report_on_synthetic_scores(tmp_path: Path) -> None:
     assert "| bc-gail | gail | 1.000 [1.000, 1.000] | bc-X over X |" in text
 
 
+def test_few_seed_statistics_say_what_they_are(tmp_path: Path) -> None:
+    """3 seeds: the t interval over seeds is printed beside the bootstrap (which covers
+    about 76 % there), and an IQM of 3 runs is labelled the mean it is."""
+    from scipy import stats
+
+    from seqil.study.report import t_interval
+
+    config, cells, anchors = fake_study(tmp_path)
+    report = build_report(config, cells, anchors)
+    (condition,) = report["conditions"]
+    rows = {row["name"]: row for row in condition["tasks"][0]["learners"]}
+    values = norm("descramble", "gail")
+    half = stats.t.ppf(0.975, 2) * values.std(ddof=1) / np.sqrt(3)  # 0.975: two-sided 95 %
+    low, high = rows["gail"]["t_interval"]
+    assert (low, high) == pytest.approx((values.mean() - half, values.mean() + half))
+    assert high - low == pytest.approx(2 * 4.303 * values.std(ddof=1) / np.sqrt(3), rel=1e-3)
+    # Over the seeds, not a collapsed axis: the bootstrap interval has width too.
+    boot = rows["gail"]["stats"]["mean"]
+    assert boot["high"] - boot["low"] > 0 and (high - low) > (boot["high"] - boot["low"])
+    aggregate = {row["name"]: row for row in condition["aggregate"]["learners"]}
+    per_seed = np.stack([norm("descramble", "gail"), norm("ner", "gail")], axis=1).mean(axis=1)
+    assert aggregate["gail"]["t_interval"] == pytest.approx(t_interval(per_seed))
+    text = to_markdown(report)
+    assert f"· t [{low:.3f}, {high:.3f}]" in text
+    assert "= mean (3 runs < 4: nothing to trim)" in text
+    assert t_interval([1.0]) is None
+
+
+def test_bc_has_learnt_only_if_every_seed_clears_the_floor() -> None:
+    """The minimum over seeds, not the mean: one seed at or under the trivial policy fails
+    the check even when the mean clears it."""
+    from seqil.study.report import _bc_check
+
+    anchors = {"trivial": {"name": "all-O", "normalised": 0.10}}
+    one_bad_seed = {"normalised": [0.40, 0.45, 0.08], "error_gaps": []}
+    assert np.mean(one_bad_seed["normalised"]) > 0.10
+    check = _bc_check(one_bad_seed, anchors, margin=0.05)
+    assert check["learnt"] is False and check["min_normalised"] == pytest.approx(0.08)
+    assert _bc_check({"normalised": [0.40, 0.45, 0.12], "error_gaps": []}, anchors, 0.05)["learnt"]
+
+
 def test_a_learner_missing_a_task_is_left_out_of_the_aggregate(tmp_path: Path) -> None:
     skip = {f"ner/gail/seed-{s}" for s in range(3)} | {"descramble/bc/seed-2"}
     config, cells, anchors = fake_study(tmp_path, skip=skip)
