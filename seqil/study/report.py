@@ -336,9 +336,16 @@ def _condition(
 
 
 def _pairs(names: Sequence[str]) -> list[tuple[str, str, str]]:
-    """(X, Y, kind): every ``bc-X`` over its ``X``, then every learner over ``bc``."""
+    """(X, Y, kind): every ``bc-X`` over its ``X``; every other ``bc-X`` over ``bc-cr``, the
+    control (on a fixed-length task cr's reward is constant, so bc-cr is BC at half the BC
+    steps: a bc-X at or below it says X's RL half adds nothing or hurts); then every
+    learner over ``bc``."""
     present = set(names)
     pairs = [(n, n[3:], "bc-X over X") for n in names if n.startswith("bc-") and n[3:] in present]
+    if "bc-cr" in present:
+        pairs += [
+            (n, "bc-cr", "bc-X over bc-cr") for n in names if n.startswith("bc-") and n != "bc-cr"
+        ]
     if "bc" in present:
         pairs += [(n, "bc", "X over bc") for n in names if n != "bc"]
     return pairs

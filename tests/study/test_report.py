@@ -209,6 +209,17 @@ def test_bc_has_learnt_only_if_every_seed_clears_the_floor() -> None:
     assert _bc_check({"normalised": [0.40, 0.45, 0.12], "error_gaps": []}, anchors, 0.05)["learnt"]
 
 
+def test_every_bc_x_is_also_compared_with_the_bc_cr_control() -> None:
+    from seqil.study.report import _pairs
+
+    pairs = _pairs(["bc", "cr", "bc-cr", "gail", "bc-gail", "bc-red"])
+    assert ("bc-gail", "bc-cr", "bc-X over bc-cr") in pairs
+    assert ("bc-red", "bc-cr", "bc-X over bc-cr") in pairs
+    assert not any(x == "bc-cr" and y == "bc-cr" for x, y, _ in pairs)
+    assert ("bc-gail", "gail", "bc-X over X") in pairs and ("gail", "bc", "X over bc") in pairs
+    assert not any(y == "bc-cr" for _, y, _ in _pairs(["bc", "gail", "bc-gail"]))
+
+
 def test_a_learner_missing_a_task_is_left_out_of_the_aggregate(tmp_path: Path) -> None:
     skip = {f"ner/gail/seed-{s}" for s in range(3)} | {"descramble/bc/seed-2"}
     config, cells, anchors = fake_study(tmp_path, skip=skip)
