@@ -17,15 +17,18 @@ and Henaff 2020, "Disagreement-Regularized Imitation Learning", Alg. 1; docs/des
    actions (the test-time policy's distribution), members in eval mode. The variance is the
    sample variance (1 / (E − 1)), as the authors' code computes it (``np.cov``); the
    clipping below does not depend on the factor.
-3. **Clipping.** C_clip(s, a) = −1 if C_U(s, a) ≤ q, else +1, with q the
-   ``dril_quantile`` quantile (paper: 0.98) of C_U over every expert pair of the training
-   demonstrations (reference prefixes and their next tokens, EOS included), computed once
-   after the ensemble is trained. (The authors' code, for small discrete action spaces,
-   keeps one quantile per action; with a vocabulary of actions most of which the expert
-   rarely or never takes that is not estimable, so one q over the expert's pairs is used,
-   as the paper's text states it.) The policy's reward is r = −C_clip: +1 where the
-   ensemble agrees about the action as much as it does on 98 % of the expert's own pairs,
-   −1 where it disagrees more — the states and actions the demonstrations do not cover.
+3. **Clipping.** C_clip(s, a) = −1 if C_U(s, a) ≤ q_a, else +1. By default
+   (``dril_threshold`` = ``per_action``) q_a is one quantile per action, as the authors'
+   ``policy_variance`` computes it: the ``dril_quantile`` quantile (paper: 0.98) of
+   C_U(s, a) over the demonstration states s (reference prefixes, EOS included) where a is
+   allowed — every allowed action at every state, not only the expert's. An action allowed
+   at no demonstration state falls back to the single q below. ``single`` keeps one q: the
+   quantile of C_U over the expert's own pairs (s, y*), as the paper's text states it;
+   it is the cheap rule where nearly the whole vocabulary is allowed (summarisation: the
+   per-action rule holds states × vocabulary values). Both are computed once, after the
+   ensemble is trained. The policy's reward is r = −C_clip: +1 where the ensemble agrees
+   about the action as much as it does at 98 % of the demonstration states, −1 where it
+   disagrees more — the states and actions the demonstrations do not cover.
 4. **Update.** One BC minibatch step and one policy-gradient step on C_clip, alternating
    in the same optimizer: ``token_rl`` with ``rl_steps`` = ``bc_steps`` = 1, fixed (dril is
    BC-regularised by construction; there is no bc-dril).
@@ -68,6 +71,7 @@ from seqil.mdp.actions import state_masks
 from seqil.mdp.batching import IGNORE_INDEX
 
 ENSEMBLE_DIR = "ensemble"
+THRESHOLD_RULES = ("per_action", "single")
 MANIFEST_FILE = "manifest.json"
 FORMAT_VERSION = 1
 INITS = ("auto", "fresh", "copy")
@@ -101,7 +105,14 @@ class DRILConfig(TokenRLConfig):
     )
     dril_quantile: float = field(
         default=0.98,
-        metadata={"help": "q is this quantile of the cost on the expert's pairs, in (0, 1)"},
+        metadata={"help": "q is this quantile of the cost on the demonstrations, in (0, 1)"},
+    )
+    dril_threshold: str = field(
+        default="per_action",
+        metadata={
+            "help": "per_action: one q per action over the demonstration states where it is "
+            "allowed (the authors' policy_variance); single: one q over the expert's pairs"
+        },
     )
 
     def __post_init__(self) -> None:
@@ -125,6 +136,11 @@ class DRILConfig(TokenRLConfig):
             )
         if not 0.0 < self.dril_quantile < 1.0:
             raise SeqilError(f"dril_quantile must be in (0, 1), got {self.dril_quantile}")
+        if self.dril_threshold not in THRESHOLD_RULES:
+            raise SeqilError(
+                f"dril_threshold must be one of {', '.join(THRESHOLD_RULES)}, got "
+                f"{self.dril_threshold!r}"
+            )
         super().__post_init__()
 
     def resolved_init(self) -> str:
@@ -142,9 +158,29 @@ def ensemble_variance(probs: torch.Tensor) -> torch.Tensor:
     return probs.var(dim=0, correction=1)
 
 
-def clipped_cost(variance: torch.Tensor, threshold: float) -> torch.Tensor:
-    """C_clip = −1 where C_U ≤ q, +1 where C_U > q (the policy's reward is −C_clip)."""
+def clipped_cost(variance: torch.Tensor, threshold: float | torch.Tensor) -> torch.Tensor:
+    """C_clip = −1 where C_U ≤ q, +1 where C_U > q (the policy's reward is −C_clip);
+    ``threshold`` is one q or a tensor of q's broadcast against ``variance``."""
     return torch.where(variance <= threshold, -torch.ones_like(variance), torch.ones_like(variance))
+
+
+def per_action_thresholds(
+    actions: torch.Tensor, variances: torch.Tensor, quantile: float, vocab: int, fallback: float
+) -> torch.Tensor:
+    """[V] q_a = the ``quantile`` quantile of the variances observed for action a (``actions``
+    [N] ids, ``variances`` [N]: one entry per allowed action per demonstration state), as
+    ``np.quantile``; ``fallback`` for an action with no entry."""
+    import numpy as np
+
+    out = np.full(vocab, float(fallback))
+    ids = actions.detach().reshape(-1).cpu().numpy()
+    values = variances.detach().reshape(-1).double().cpu().numpy()
+    order = np.argsort(ids, kind="stable")
+    ids, values = ids[order], values[order]
+    starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]]) if ids.size else np.array([], int)
+    for begin, end in zip(starts, np.r_[starts[1:], ids.size], strict=True):
+        out[ids[begin]] = float(np.quantile(values[begin:end], quantile))
+    return torch.from_numpy(out)
 
 
 def quantile_threshold(values: torch.Tensor, quantile: float) -> float:
@@ -271,7 +307,10 @@ class EnsembleDisagreement:
         self.ensemble_steps = int(ensemble_steps)
         self.members = [m.eval().requires_grad_(False) for m in members]
         self.task_actions = task_actions
-        self.threshold, self.quantile = float(threshold), float(quantile)
+        self.threshold: float | torch.Tensor = (
+            threshold.double() if isinstance(threshold, torch.Tensor) else float(threshold)
+        )
+        self.quantile = float(quantile)
         self.start_id, self.pad_id = int(start_id), int(pad_id)
         self._cached: tuple[PairBatch, torch.Tensor] | None = None
 
@@ -298,14 +337,16 @@ class EnsembleDisagreement:
     def update(self, expert: PairBatch, policy: PairBatch) -> dict[str, float]:
         expert_var, policy_var = self.variances(expert, policy)
         self._cached = (policy, policy_var)
-        expert_cost = clipped_cost(expert_var, self.threshold)
-        policy_cost = clipped_cost(policy_var, self.threshold)
+        expert_cost = clipped_cost(expert_var, self.thresholds(expert.actions))
+        policy_cost = clipped_cost(policy_var, self.thresholds(policy.actions))
         return {
             "expert_variance": float(masked_mean(expert_var, expert.mask)),
             "policy_variance": float(masked_mean(policy_var, policy.mask)),
             "expert_cost": float(masked_mean(expert_cost, expert.mask)),
             "policy_cost": float(masked_mean(policy_cost, policy.mask)),
-            "threshold": self.threshold,
+            "threshold": float(self.thresholds(policy.actions)[policy.mask].mean())
+            if policy.mask.any()
+            else 0.0,
         }
 
     @torch.no_grad()
@@ -314,19 +355,30 @@ class EnsembleDisagreement:
             variance = self._cached[1]
         else:
             (variance,) = self.variances(policy)
-        reward = -clipped_cost(variance, self.threshold)
+        reward = -clipped_cost(variance, self.thresholds(policy.actions))
         return torch.where(policy.mask, reward, torch.zeros_like(reward))
 
+    def thresholds(self, actions: torch.Tensor) -> torch.Tensor:
+        """[B, T] q for each action of ``actions`` (one q, or q_a per action), float32."""
+        if isinstance(self.threshold, torch.Tensor):
+            table = self.threshold.to(device=actions.device, dtype=torch.float32)
+            return table[actions.clamp(min=0, max=table.numel() - 1)]
+        return torch.full(actions.shape, self.threshold, device=actions.device)
+
     def state_dict(self) -> dict[str, torch.Tensor]:
+        threshold = self.threshold
+        if not isinstance(threshold, torch.Tensor):
+            threshold = torch.tensor([threshold], dtype=torch.float64)
         return {
-            "threshold": torch.tensor([self.threshold], dtype=torch.float64),
+            "threshold": threshold,
             "quantile": torch.tensor([self.quantile], dtype=torch.float64),
         }
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         if "threshold" not in state:
             raise SeqilError("the saved reward model is not DRIL's (no threshold)")
-        self.threshold = float(state["threshold"].reshape(-1)[0])
+        saved = state["threshold"].reshape(-1).double()
+        self.threshold = float(saved[0]) if saved.numel() == 1 else saved
         if "quantile" in state:
             self.quantile = float(state["quantile"].reshape(-1)[0])
 
@@ -472,14 +524,48 @@ def _save_member(model: Any, target: Path) -> None:
     os.replace(tmp, target)
 
 
+def member_distributions(
+    members: Sequence[torch.nn.Module],
+    input_ids: torch.Tensor,
+    attention_mask: torch.Tensor,
+    actions: torch.Tensor,
+    task_actions: Any,
+    start_id: int,
+    pad_id: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """([E, B, T, V] π_e(· | s_t) of every member along the action sequences ``actions``
+    [B, T], each softmax restricted to the allowed actions; [B, T, V] the allowed mask):
+    float32, no gradient, members in eval mode."""
+    device = input_ids.device
+    decoder = decoder_inputs(actions, start_id, pad_id)
+    allowed = None
+    out = []
+    with torch.no_grad(), torch.autocast(device_type=device.type, enabled=False):
+        for member in members:
+            member.to(device)
+            logits = member(
+                input_ids=input_ids, attention_mask=attention_mask, decoder_input_ids=decoder
+            ).logits.float()
+            if allowed is None:
+                vocab = logits.shape[-1]
+                allowed = state_masks(task_actions, input_ids, actions, actions.shape[1], vocab)
+                allowed = allowed.to(logits.device)
+            logits = logits.masked_fill(~allowed, float("-inf"))
+            out.append(torch.softmax(logits, dim=-1).nan_to_num(0.0))
+    assert allowed is not None
+    return torch.stack(out), allowed
+
+
 def expert_variances(
     members: Sequence[torch.nn.Module],
     prepared: Prepared,
     batch_size: int,
     device: torch.device | str = "cpu",
-) -> torch.Tensor:
-    """C_U of every expert pair of the training demonstrations (flat, CPU float64), the
-    members run on ``device`` in batches of ``batch_size`` examples."""
+    per_action: bool = False,
+) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
+    """C_U over the training demonstrations, the members run on ``device``: (the expert
+    pairs' C_U(s, y*) [N], flat CPU float64; with ``per_action``, (action ids [M], C_U [M])
+    for every allowed action at every demonstration state, else None)."""
     from seqil.algorithms.data import Collator
 
     device = torch.device(device)
@@ -488,20 +574,37 @@ def expert_variances(
     actions = prepared.action_mask()
     collate = Collator(prepared.pad_id)
     rows = prepared.train.select_columns(["input_ids", "labels"])
-    out = []
-    for begin in range(0, len(rows), batch_size):
-        chunk = rows[begin : begin + batch_size]
+    # The full distributions are E × B × T × V floats: fewer rows at a time.
+    step = min(batch_size, 16) if per_action else batch_size
+    out, ids, values = [], [], []
+    for begin in range(0, len(rows), step):
+        chunk = rows[begin : begin + step]
         batch = collate(
             [{key: chunk[key][i] for key in chunk} for i in range(len(chunk["labels"]))]
         )
         labels = batch["labels"].to(device)
         mask = labels != IGNORE_INDEX
-        probs = member_probabilities(
-            members, batch["input_ids"].to(device), batch["attention_mask"].to(device),
-            labels, mask, actions, start_id, prepared.pad_id,
-        )  # fmt: skip
-        out.append(ensemble_variance(probs)[mask].double().cpu())
-    return torch.cat(out) if out else torch.zeros(0, dtype=torch.float64)
+        source = batch["input_ids"].to(device), batch["attention_mask"].to(device)
+        if not per_action:
+            probs = member_probabilities(
+                members, *source, labels, mask, actions, start_id, prepared.pad_id
+            )
+            out.append(ensemble_variance(probs)[mask].double().cpu())
+            continue
+        taken = torch.where(mask, labels, torch.full_like(labels, prepared.pad_id))
+        dists, allowed = member_distributions(
+            members, *source, taken, actions, start_id, prepared.pad_id
+        )
+        variance = ensemble_variance(dists)  # [B, T, V]
+        pairs = variance.gather(-1, taken.unsqueeze(-1)).squeeze(-1)
+        out.append(pairs[mask].double().cpu())
+        where = allowed & mask.unsqueeze(-1)
+        ids.append(where.nonzero()[:, 2].cpu())
+        values.append(variance[where].double().cpu())
+    expert = torch.cat(out) if out else torch.zeros(0, dtype=torch.float64)
+    if not per_action:
+        return expert, None
+    return expert, (torch.cat(ids), torch.cat(values))
 
 
 def _say(message: str) -> None:
@@ -516,7 +619,7 @@ def _say(message: str) -> None:
 
 def build_ensemble(
     prepared: Prepared, config: DRILConfig
-) -> tuple[list[torch.nn.Module], float, int]:
+) -> tuple[list[torch.nn.Module], float | torch.Tensor, int]:
     """The E members (trained, or loaded from a resumed run's ``ensemble/``), q, and the
     members' gradient steps in all (from the manifest for loaded ones)."""
     from seqil.algorithms.distributed import barrier
@@ -555,19 +658,41 @@ def build_ensemble(
     manifest["ensemble_size"] = config.ensemble_size
     manifest["seeds"] = [member_seeds(config.seed, i) for i in range(config.ensemble_size)]
     saved = manifest.get("threshold")
-    wanted = {"quantile": float(config.dril_quantile), "members": config.ensemble_size}
+    wanted = {
+        "quantile": float(config.dril_quantile),
+        "members": config.ensemble_size,
+        "rule": config.dril_threshold,
+    }
+    threshold: float | torch.Tensor
     if isinstance(saved, dict) and {k: saved.get(k) for k in wanted} == wanted:
-        threshold = float(saved["value"])
+        value = saved["value"]
+        threshold = (
+            torch.tensor(value, dtype=torch.float64) if isinstance(value, list) else float(value)
+        )
     else:
-        values = expert_variances(
-            members, prepared, config.per_device_eval_batch_size, config.device
+        per_action = config.dril_threshold == "per_action"
+        values, entries = expert_variances(
+            members, prepared, config.per_device_eval_batch_size, config.device, per_action
         )
-        threshold = quantile_threshold(values, config.dril_quantile)
-        manifest["threshold"] = {**wanted, "value": threshold, "pairs": int(values.numel())}
-        _say(
-            f"q = {threshold:.4g}, the {config.dril_quantile} quantile of the ensemble's "
-            f"variance over {values.numel()} expert pairs"
-        )
+        single = quantile_threshold(values, config.dril_quantile)
+        threshold = single
+        if entries is not None:
+            vocab = int(prepared.model.config.vocab_size)
+            threshold = per_action_thresholds(*entries, config.dril_quantile, vocab, single)
+        stored = threshold.tolist() if isinstance(threshold, torch.Tensor) else threshold
+        manifest["threshold"] = {**wanted, "value": stored, "pairs": int(values.numel())}
+        if entries is None:
+            _say(
+                f"q = {single:.4g}, the {config.dril_quantile} quantile of the ensemble's "
+                f"variance over {values.numel()} expert pairs"
+            )
+        else:
+            seen = int(torch.unique(entries[0]).numel())
+            _say(
+                f"q_a: the {config.dril_quantile} quantile of each action's ensemble "
+                f"variance over the demonstration states ({entries[0].numel()} values, "
+                f"{seen} actions; {single:.4g} for the others)"
+            )
     _write_manifest(path, manifest)
     barrier()
     steps = sum(int(records[i].get("steps") or 0) for i in range(config.ensemble_size))

@@ -6,7 +6,6 @@ the ensemble is saved in the run folder and a resumed run reuses it instead of r
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -95,7 +94,7 @@ def test_variance_and_clipping_by_hand() -> None:
     assert stats["policy_cost"] == pytest.approx((1 - 1 + 1 - 1 - 1) / 5)  # C_clip = −r
     assert stats["expert_cost"] == pytest.approx(0.0)  # +1 at step 0, −1 at step 1
     assert stats["expert_variance"] == pytest.approx(variance[0] / 2, abs=1e-6)
-    assert stats["threshold"] == 0.01
+    assert stats["threshold"] == pytest.approx(0.01)
     # A batch it has not just seen is computed afresh, with the same result.
     fresh = pair_batch([[0, 1], [1, 2], [2, 0]], [[True, True], [True, True], [True, False]])
     assert torch.equal(model.rewards(fresh), reward)
@@ -191,6 +190,33 @@ def _members(out: Path) -> dict[str, dict[str, torch.Tensor]]:
     }
 
 
+def test_per_action_and_single_thresholds_clip_differently() -> None:
+    """Two members. Action 0's variance over the demonstration states is small, action 1's
+    large: one q over everything lets a policy pair of action 0 at a variance well above
+    anything the demonstrations showed for it count as agreement (−1); its own q_a does not."""
+    from seqil.algorithms.dril import clipped_cost, per_action_thresholds
+
+    # Per demonstration state, the two members' probabilities of actions 0 and 1.
+    members = torch.tensor(
+        [
+            [[0.50, 0.10], [0.50, 0.20], [0.52, 0.30], [0.50, 0.40]],
+            [[0.50, 0.90], [0.52, 0.80], [0.50, 0.70], [0.54, 0.60]],
+        ]
+    )  # [E = 2, states = 4, actions = 2]
+    variance = ensemble_variance(members)  # [4, 2]
+    ids = torch.tensor([0, 1]).repeat(4)
+    q_a = per_action_thresholds(ids, variance.reshape(-1), 0.98, vocab=3, fallback=-1.0)
+    single = float(np.quantile(variance.reshape(-1).numpy(), 0.98))
+    assert float(q_a[0]) == pytest.approx(float(np.quantile(variance[:, 0].numpy(), 0.98)))
+    assert float(q_a[1]) == pytest.approx(float(np.quantile(variance[:, 1].numpy(), 0.98)))
+    assert float(q_a[2]) == -1.0  # never allowed: the fallback
+    # A policy pair of action 0 whose members give 0.3 and 0.7.
+    pair = ensemble_variance(torch.tensor([[0.3], [0.7]]))
+    assert float(q_a[0]) < float(pair) < single
+    assert float(clipped_cost(pair, single)) == -1.0
+    assert float(clipped_cost(pair, q_a[torch.tensor([0])])) == 1.0
+
+
 def test_train_evaluate_and_resume_through_the_cli(tmp_path: Path, capsys, monkeypatch) -> None:
     from safetensors.torch import load_file
 
@@ -234,18 +260,40 @@ def test_train_evaluate_and_resume_through_the_cli(tmp_path: Path, capsys, monke
     )
     threshold = manifest["threshold"]["value"]
     state = load_file(str(out / "reward_model.safetensors"))
-    assert float(state["threshold"][0]) == threshold
+    assert manifest["threshold"]["rule"] == "per_action"
+    assert torch.allclose(state["threshold"], torch.tensor(threshold, dtype=torch.float64))
 
-    # q is the 0.98 quantile of the saved members' variance on every expert pair.
+    # q_a is the 0.98 quantile of each action's ensemble variance over the demonstration
+    # states where it is allowed; unseen actions get the expert pairs' single q.
     config = parse_config(DRILConfig, ["--output-dir", str(tmp_path / "unused"), *TINY])
     prepared = prepare(config)
     ensemble = [
         type(prepared.model).from_pretrained(str(out / "ensemble" / f"member-{e}")).eval()
         for e in range(2)
     ]
-    values = dril.expert_variances(ensemble, prepared, 8)
-    assert manifest["threshold"]["pairs"] == values.numel() > 0
-    assert threshold == pytest.approx(float(np.quantile(values.numpy(), 0.98)))
+    values, (ids, entries) = dril.expert_variances(ensemble, prepared, 8, per_action=True)
+    # Counted independently, one sentence at a time (no padding anywhere): one entry per
+    # allowed action per reference state, one expert pair per reference token.
+    from seqil.mdp.actions import state_masks
+
+    vocab = prepared.model.config.vocab_size
+    allowed_count = pairs = 0
+    for row in prepared.train:
+        source, labels = torch.tensor([row["input_ids"]]), torch.tensor([row["labels"]])
+        allowed = state_masks(prepared.action_mask(), source, labels, labels.shape[1], vocab)
+        allowed_count += int(allowed.sum())
+        pairs += labels.shape[1]
+    assert ids.numel() == entries.numel() == allowed_count
+    assert manifest["threshold"]["pairs"] == values.numel() == pairs
+    single = float(np.quantile(values.numpy(), 0.98))
+    table = torch.tensor(threshold, dtype=torch.float64)
+    seen = torch.unique(ids)
+    for action in seen[:5].tolist():
+        by_hand = float(np.quantile(entries[ids == action].numpy(), 0.98))
+        assert float(table[action]) == pytest.approx(by_hand)
+    unseen = torch.ones(vocab, dtype=torch.bool)
+    unseen[seen] = False
+    assert torch.allclose(table[unseen], torch.tensor(single, dtype=torch.float64))
 
     # The policy moved.
     start = prepared.model.state_dict()
@@ -277,7 +325,7 @@ def test_train_evaluate_and_resume_through_the_cli(tmp_path: Path, capsys, monke
     again = _members(out)
     assert all(torch.equal(v, members["member-1"][k]) for k, v in again["member-1"].items())
     final = json.loads((out / "ensemble" / "manifest.json").read_text())
-    assert math.isclose(final["threshold"]["value"], threshold, rel_tol=1e-9)
+    assert np.allclose(final["threshold"]["value"], threshold, rtol=1e-9)
 
     # Other ensemble options cannot resume this ensemble; a fresh start retrains it.
     capsys.readouterr()

@@ -10,5 +10,9 @@ ensemble_size: 5
 ensemble_epochs: 10.0
 ensemble_learning_rate: 0.001
 dril_quantile: 0.98
+# One q over the expert's pairs: nearly the whole vocabulary is allowed at every state, so
+# the per-action rule (one quantile per action over states × vocabulary values, about 3e8
+# here) does not fit in memory.
+dril_threshold: single
 rl_steps: 1
 bc_steps: 1
