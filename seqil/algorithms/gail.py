@@ -30,6 +30,7 @@ dict of tensors — is shared with ``airl``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -48,6 +49,7 @@ from seqil.algorithms.token_rl import (
     require_bc_steps,
     train_token_rl,
 )
+from seqil.errors import SeqilError
 
 
 @dataclass
@@ -56,6 +58,19 @@ class GAILConfig(TokenRLConfig):
     ``reward_learning_rate`` and ``reward_updates``."""
 
     algo: str = field(default="gail", metadata={"help": "the learner"})
+    entropy_coef: float = field(
+        default=0.0,
+        metadata={
+            "help": "λ of the −λH(π) term of GAIL's objective (Ho & Ermon 2016, the talk's "
+            "slide): the policy loss subtracts λ × the mean entropy of π(·|s_t) over the "
+            "sampled states. 0 (off) by default: the talk writes the term with no value"
+        },
+    )
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.entropy_coef) and self.entropy_coef >= 0):
+            raise SeqilError(f"entropy_coef must be >= 0, got {self.entropy_coef}")
+        super().__post_init__()
 
 
 @dataclass

@@ -303,7 +303,8 @@ class TokenRLObjective:
         logits = outputs.logits
         if self.config.sample_temperature != 1.0:
             logits = logits / self.config.sample_temperature
-        picked, _ = masked_log_probs(logits, actions, allowed.to(logits.device))
+        picked, distribution = masked_log_probs(logits, actions, allowed.to(logits.device))
+        self.last_distribution = distribution
         return picked, outputs
 
     def loss(
@@ -361,6 +362,13 @@ class TokenRLObjective:
             if values.numel() > 1 and float(values.std()) > 1e-8:
                 advantages = (advantages - values.mean()) / values.std() * live
         loss = policy_gradient_loss(picked, advantages, live)
+        entropy_coef = float(getattr(config, "entropy_coef", 0.0) or 0.0)
+        if entropy_coef > 0:
+            # GAIL's −λH(π): the mean entropy of π(· | s_t) over the sampled states, under
+            # the sampler's distribution (the scoring pass above), with its gradient.
+            entropy = policy_entropy(self.last_distribution)
+            loss = loss - entropy_coef * masked_mean(entropy, live)
+            self.stats["entropy"].append(float(masked_mean(entropy.detach(), live)))
 
         stats = self.stats
         per_sample = rewards.sum(1)
@@ -447,6 +455,13 @@ def require_bc_steps(config: TokenRLConfig, plain: str) -> None:
             f"{config.algo} needs bc_steps >= 1 (use {plain} for the RL update alone), "
             f"got {config.bc_steps}"
         )
+
+
+def policy_entropy(log_probs: torch.Tensor) -> torch.Tensor:
+    """[B, T] H(π(· | s_t)) = −Σ_a π(a | s_t) log π(a | s_t) of masked log-probabilities
+    ``log_probs`` [B, T, V] (−∞ outside the allowed set, which adds nothing)."""
+    finite = log_probs.masked_fill(~torch.isfinite(log_probs), 0.0)
+    return -(log_probs.exp() * finite).sum(-1)
 
 
 def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -627,6 +642,7 @@ __all__ = [
     "features_device",
     "leave_one_out_baseline",
     "masked_mean",
+    "policy_entropy",
     "load_reward_model",
     "pair_mlp",
     "require_bc_steps",

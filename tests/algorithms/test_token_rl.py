@@ -282,3 +282,41 @@ def test_samples_are_scored_under_the_tempered_distribution_that_drew_them(
     untempered, _ = masked_log_probs(logits, tokens, allowed)
     assert torch.allclose(policy.log_probs[live], tempered[live], atol=1e-5)
     assert not torch.allclose(policy.log_probs[live], untempered[live], atol=1e-2)
+
+
+def test_gails_entropy_term_is_minus_lambda_times_the_mean_entropy(tmp_path: Path) -> None:
+    """GAIL's −λH(π) (the talk's objective): the loss with entropy_coef λ is the loss
+    without it minus λ × the mean over sampled states of H(π(·|s_t)), computed by hand."""
+    from seqil.algorithms.data import Collator
+    from seqil.algorithms.rl import masked_log_probs
+    from seqil.mdp.actions import state_masks
+
+    losses, entropies = {}, {}
+    for coef in (0.0, 0.5):
+        extra = ("--samples-per-source", "2", "--entropy-coef", str(coef))
+        config, prepared = _prepared("summarize", tmp_path / str(coef), "gail", extra)
+        model = prepared.model.train()
+        reward = CapturingReward()
+        objective = TokenRLObjective(prepared, config, reward, StateFeatures(model, prepared.pad_id))
+        batch = Collator(prepared.pad_id)(list(prepared.train.select(range(2))))
+        losses[coef], _ = objective.loss(model, batch, None, 0)
+        policy = reward.policy[0]
+        tokens, live = policy.actions, policy.mask
+        model.eval()
+        start = torch.full_like(tokens[:, :1], prepared.pad_id)
+        with torch.no_grad():
+            logits = model(
+                input_ids=policy.input_ids, attention_mask=policy.attention_mask,
+                decoder_input_ids=torch.cat([start, tokens[:, :-1]], 1),
+            ).logits  # fmt: skip
+        allowed = state_masks(
+            prepared.action_mask(), policy.input_ids, tokens, tokens.shape[1], logits.shape[-1]
+        )
+        _, log_probs = masked_log_probs(logits, tokens, allowed)
+        p = log_probs.exp()
+        by_hand = -(p * torch.where(allowed, log_probs, torch.zeros_like(log_probs))).sum(-1)
+        entropies[coef] = float(by_hand[live].mean())
+        if coef:
+            assert objective.pop_stats()["entropy"] == pytest.approx(entropies[coef], rel=1e-4)
+    assert entropies[0.0] == pytest.approx(entropies[0.5])  # the same seeded samples
+    assert float(losses[0.5]) == pytest.approx(float(losses[0.0]) - 0.5 * entropies[0.5], rel=1e-4)
