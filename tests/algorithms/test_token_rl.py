@@ -297,7 +297,8 @@ def test_gails_entropy_term_is_minus_lambda_times_the_mean_entropy(tmp_path: Pat
         config, prepared = _prepared("summarize", tmp_path / str(coef), "gail", extra)
         model = prepared.model.train()
         reward = CapturingReward()
-        objective = TokenRLObjective(prepared, config, reward, StateFeatures(model, prepared.pad_id))
+        features = StateFeatures(model, prepared.pad_id)
+        objective = TokenRLObjective(prepared, config, reward, features)
         batch = Collator(prepared.pad_id)(list(prepared.train.select(range(2))))
         losses[coef], _ = objective.loss(model, batch, None, 0)
         policy = reward.policy[0]
