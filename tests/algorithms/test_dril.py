@@ -285,6 +285,9 @@ def test_train_evaluate_and_resume_through_the_cli(tmp_path: Path, capsys, monke
         pairs += labels.shape[1]
     assert ids.numel() == entries.numel() == allowed_count
     assert manifest["threshold"]["pairs"] == values.numel() == pairs
+    single_values, none = dril.expert_variances(ensemble, prepared, 8)
+    assert none is None and single_values.numel() == pairs  # the single rule: no padding either
+    assert torch.allclose(single_values, values, atol=1e-6)
     single = float(np.quantile(values.numpy(), 0.98))
     table = torch.tensor(threshold, dtype=torch.float64)
     seen = torch.unique(ids)

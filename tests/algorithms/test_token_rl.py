@@ -321,3 +321,115 @@ def test_gails_entropy_term_is_minus_lambda_times_the_mean_entropy(tmp_path: Pat
             assert objective.pop_stats()["entropy"] == pytest.approx(entropies[coef], rel=1e-4)
     assert entropies[0.0] == pytest.approx(entropies[0.5])  # the same seeded samples
     assert float(losses[0.5]) == pytest.approx(float(losses[0.0]) - 0.5 * entropies[0.5], rel=1e-4)
+
+
+class CountingReward(CapturingReward):
+    """CapturingReward that counts its updates."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.updates = 0
+
+    def update(self, expert: PairBatch, policy: PairBatch) -> dict[str, float]:
+        self.updates += 1
+        return super().update(expert, policy)
+
+
+def test_discount_normalisation_and_reward_updates_by_hand(tmp_path: Path, monkeypatch) -> None:
+    """--discount 0.5, --normalize-advantages and --reward-updates 3 together: the advantages
+    the loss uses equal a by-hand computation (γ-discounted reward-to-go, leave-one-out
+    baseline, normalised over the sampled positions only, never the padding), and the
+    reward model is updated 3 times per RL step."""
+    import seqil.algorithms.token_rl as token_rl
+    from seqil.algorithms.data import Collator
+
+    seen: list[tuple[torch.Tensor, torch.Tensor]] = []
+    original = token_rl.policy_gradient_loss
+
+    def spy(picked, advantages, mask):
+        seen.append((advantages.detach().clone(), mask.clone()))
+        return original(picked, advantages, mask)
+
+    monkeypatch.setattr(token_rl, "policy_gradient_loss", spy)
+    extra = ("--samples-per-source", "3", "--discount", "0.5", "--normalize-advantages", "true",
+             "--reward-updates", "3")  # fmt: skip
+    config, prepared = _prepared("summarize", tmp_path, extra=extra)
+    model = prepared.model.train()
+    reward = CountingReward()
+    objective = TokenRLObjective(prepared, config, reward, StateFeatures(model, prepared.pad_id))
+    batch = Collator(prepared.pad_id)(list(prepared.train.select(range(2))))
+    objective.loss(model, batch, None, 0)
+    assert reward.updates == 3
+
+    (advantages, live), policy = seen[0], reward.policy[0]
+    assert torch.equal(live, policy.mask) and not bool(live.all())  # some padding exists
+    rewards = reward.rewards(policy)
+    steps = rewards.shape[1]
+    returns = torch.zeros_like(rewards)
+    for b in range(rewards.shape[0]):  # G_t = Σ_{t' ≥ t} 0.5^{t' − t} r_t', one row at a time
+        for t in range(steps):
+            if live[b, t]:
+                returns[b, t] = sum(
+                    0.5 ** (u - t) * float(rewards[b, u]) for u in range(t, steps) if live[b, u]
+                )
+    grouped = returns.reshape(2, 3, steps)
+    baseline = ((grouped.sum(1, keepdim=True) - grouped) / 2).reshape(6, steps)
+    raw = (returns - baseline) * live
+    values = raw[live]
+    expected = (raw - values.mean()) / values.std() * live  # over live positions only
+    assert torch.allclose(advantages, expected, atol=1e-5)
+    assert torch.equal(advantages[~live], torch.zeros_like(advantages[~live]))
+
+
+class LogProbReward(CapturingReward):
+    """Asks for the policy's log π of the expert's pairs too (as AIRL's D does)."""
+
+    uses_policy_log_probs = True
+
+
+def test_the_experts_log_pi_is_read_in_the_samplers_mode(tmp_path: Path) -> None:
+    """With dropout 0.5 on, the expert pairs' log π(a | s) must be the sampler's (eval
+    mode), the same policy the samples' log π come from."""
+    from seqil.algorithms.data import Collator
+    from seqil.algorithms.rl import masked_log_probs
+    from seqil.mdp.actions import state_masks
+
+    extra = ("--samples-per-source", "2", "--dropout-rate", "0.5")
+    config, prepared = _prepared("descramble", tmp_path, extra=extra)
+    model = prepared.model.train()
+    reward = LogProbReward()
+    objective = TokenRLObjective(prepared, config, reward, StateFeatures(model, prepared.pad_id))
+    batch = Collator(prepared.pad_id)(list(prepared.train.select(range(3))))
+    objective.loss(model, batch, None, 0)
+    assert model.training  # restored
+    expert = reward.seen[0]
+    actions = expert.actions
+    model.eval()
+    start = torch.full_like(actions[:, :1], prepared.pad_id)
+    with torch.no_grad():
+        logits = model(
+            input_ids=expert.input_ids, attention_mask=expert.attention_mask,
+            decoder_input_ids=torch.cat([start, actions[:, :-1]], 1),
+        ).logits  # fmt: skip
+    allowed = state_masks(
+        prepared.action_mask(), expert.input_ids, actions, actions.shape[1], logits.shape[-1]
+    )
+    by_hand, _ = masked_log_probs(logits, actions, allowed)
+    assert torch.allclose(expert.log_probs[expert.mask], by_hand[expert.mask], atol=1e-5)
+
+
+def test_the_reward_factories_pass_their_options_on(tmp_path: Path) -> None:
+    """AIRL's γ is --discount and RED's σ is --red-sigma (a factory that dropped either
+    would build a reward model with the default)."""
+    from seqil.algorithms import airl, red
+
+    config, prepared = _prepared("descramble", tmp_path, "airl", ("--discount", "0.7"))
+    features = StateFeatures(prepared.model, prepared.pad_id)
+    built = airl.make_reward_model(prepared, config, features)
+    assert built.discount == pytest.approx(0.7)
+    config, prepared = _prepared(
+        "descramble", tmp_path, "red", ("--red-sigma", "2.5", "--red-output-dim", "5")
+    )
+    built = red.make_reward_model(prepared, config, features)
+    assert built.sigma == pytest.approx(2.5)
+    assert built.target[-1].out_features == 5

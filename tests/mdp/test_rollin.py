@@ -306,3 +306,89 @@ def test_stopping_late_changes_nothing(monkeypatch, model, batch, options) -> No
     for field in ("tokens", "lengths", "from_expert", "finished"):
         assert torch.equal(getattr(prompt, field), getattr(late, field)), field
     assert prompt.tokens.shape[1] == int(prompt.lengths.max())
+
+
+# ---------------------------------------------------------------------- direct checks
+def test_pure_expert_flags_only_the_actions_taken(model, batch) -> None:
+    """from_expert is exactly the positions a row acted at (padding is no expert action)."""
+    source, mask, refs, lengths = batch
+    expert = OracleExpert(get_oracle("hamming", eos_id=EOS), refs, lengths, EOS)
+    out = roll_in(
+        model, source, mask, max_length=9, eos_id=EOS, pad_id=PAD, expert=expert, beta=1.0
+    )
+    taken = torch.arange(out.tokens.shape[1])[None, :] < out.lengths[:, None]
+    assert torch.equal(out.from_expert, taken)
+
+
+def test_one_decoder_call_per_step(model, batch) -> None:
+    """The roll-in stops at the step where the last row ends: as many decoder calls as the
+    longest row's actions, not one more."""
+    source, mask, _, _ = batch
+    calls = []
+    handle = model.get_decoder().register_forward_hook(lambda *args: calls.append(1))
+    try:
+        out = roll_in(model, source, mask, max_length=9, eos_id=EOS, pad_id=PAD)
+    finally:
+        handle.remove()
+    assert len(calls) == int(out.lengths.max())
+
+
+def test_sampling_divides_the_logits_by_the_temperature(model, batch, monkeypatch) -> None:
+    """The first step's sampling distribution is softmax(z / τ) of the model's logits, for
+    sample=True and for per-row sampling alike."""
+    import seqil.mdp.rollin as rollin_module
+
+    source, mask, _, _ = batch
+    start = torch.full((source.shape[0], 1), PAD, dtype=torch.long)
+    with torch.no_grad():
+        logits = model(input_ids=source, attention_mask=mask, decoder_input_ids=start).logits
+    want = torch.softmax(logits[:, 0] / 3.0, dim=-1)
+    for sample in (True, torch.ones(source.shape[0], dtype=torch.bool)):
+        seen: list[torch.Tensor] = []
+        original = rollin_module.sample_categorical
+
+        def spy(probs, generator, _original=original, _seen=seen):
+            _seen.append(probs.detach().clone())
+            return _original(probs, generator)
+
+        monkeypatch.setattr(rollin_module, "sample_categorical", spy)
+        roll_in(
+            model, source, mask, max_length=3, eos_id=EOS, pad_id=PAD, sample=sample,
+            temperature=3.0, generator=torch.Generator().manual_seed(0),
+        )  # fmt: skip
+        monkeypatch.setattr(rollin_module, "sample_categorical", original)
+        assert torch.allclose(seen[0].reshape(want.shape), want, atol=1e-5)
+
+
+def test_forced_prefixes_of_different_lengths_end_where_they_say(model, batch) -> None:
+    """Row b's first forced_lengths[b] actions are forced, and not one more: the forced
+    token (9) is outside the mask, so the policy never picks it itself."""
+    source, mask, _, _ = batch
+    n = source.shape[0]
+
+    def not_nine(src: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        allowed = torch.ones(src.shape[0], V, dtype=torch.bool)
+        allowed[:, [PAD, 9]] = False
+        return allowed
+
+    forced_lengths = torch.tensor([0, 1, 2, 3, 1, 0])[:n]
+    out = roll_in(
+        model, source, mask, max_length=6, eos_id=EOS, pad_id=PAD, action_mask=not_nine,
+        forced=torch.full((n, 3), 9), forced_lengths=forced_lengths,
+    )  # fmt: skip
+    for row in range(n):
+        k = int(forced_lengths[row])
+        assert out.tokens[row, :k].tolist() == [9] * k
+        assert 9 not in out.tokens[row, k : int(out.lengths[row])].tolist(), row
+
+
+def test_state_masks_read_each_state_at_its_own_step(batch) -> None:
+    """state_masks(...)[:, t] is the mask of the state prefix[:, :t], for a candidate-set
+    mask whose EOS depends on the step (allowed from the third action on)."""
+    from seqil.mdp.actions import state_masks
+
+    source, _, refs, _ = batch
+    bag = _Bag(refs[:, :4])
+    masks = state_masks(bag, source, refs, refs.shape[1], V)
+    for t in range(refs.shape[1]):
+        assert torch.equal(masks[:, t], bag(source, refs[:, :t])), t

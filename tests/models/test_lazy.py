@@ -84,6 +84,24 @@ def test_knn_vote_equals_brute_force(store, k: int) -> None:
         assert scores[q].argmax() == best[policy[q, best].argmax()]
 
 
+@pytest.mark.parametrize("k", [3, 7])
+def test_a_lazy_policys_scores_are_the_k_neighbour_vote(store, model, k: int) -> None:
+    """LazyPolicy.scores against a brute-force vote of the k nearest stored states (a
+    policy that searched one neighbour whatever k is would fail here)."""
+    features, actions, queries, policy_logits = store
+    lazy = LazyPolicy(
+        model, torch.from_numpy(features), torch.from_numpy(actions), LazySettings(k=k)
+    )
+    eps = lazy.settings.tie_epsilon
+    got = lazy.scores(torch.from_numpy(queries), torch.from_numpy(policy_logits)).numpy()
+    _, want_actions = _brute_force(features, actions, queries, k)
+    vote = np.zeros((len(queries), VOCAB))
+    for q in range(len(queries)):
+        for a in want_actions[q]:
+            vote[q, a] += 1.0 / k
+    np.testing.assert_allclose(got, _expected_scores(vote, policy_logits, eps), atol=1e-5)
+
+
 def test_lwl_weights_are_the_hand_computed_kernel() -> None:
     h = 0.5
     squared = torch.tensor([[0.0, h**2, 4 * h**2, 9.0], [1e4, 1e4, 1e4 + 2 * h**2, 0.0]])
