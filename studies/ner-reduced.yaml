@@ -36,11 +36,11 @@ learners:
   - {name: lwl, init: bc}
   # The reward learners start from the same seed's BC cell, as in the talk (studies/talk.yaml).
   - {name: cr, init: bc, options: {samples_per_source: 2}}
-  - {name: bc-cr, init: bc, options: {samples_per_source: 2}}
+  - {name: bc_cr, init: bc, options: {samples_per_source: 2}}
   - {name: gail, init: bc, options: {samples_per_source: 2}}
-  - {name: bc-gail, init: bc, options: {samples_per_source: 2}}
+  - {name: bc_gail, init: bc, options: {samples_per_source: 2}}
   - {name: airl, init: bc, options: {samples_per_source: 2}}
-  - {name: bc-airl, init: bc, options: {samples_per_source: 2}}
+  - {name: bc_airl, init: bc, options: {samples_per_source: 2}}
   - {name: red, init: bc, options: {samples_per_source: 2}}
-  - {name: bc-red, init: bc, options: {samples_per_source: 2}}
+  - {name: bc_red, init: bc, options: {samples_per_source: 2}}
   - {name: dril, init: bc, options: {samples_per_source: 2, ensemble_size: 3, ensemble_epochs: 0.5}}

@@ -55,11 +55,11 @@ learners:
   - {name: knn, init: bc}
   - {name: lwl, init: bc}
   - {name: cr, init: bc}
-  - {name: bc-cr, init: bc}
+  - {name: bc_cr, init: bc}
   - {name: gail, init: bc}
-  - {name: bc-gail, init: bc}
+  - {name: bc_gail, init: bc}
   - {name: airl, init: bc}
-  - {name: bc-airl, init: bc}
+  - {name: bc_airl, init: bc}
   - {name: red, init: bc}
-  - {name: bc-red, init: bc}
+  - {name: bc_red, init: bc}
   - {name: dril, init: bc}

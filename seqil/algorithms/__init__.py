@@ -28,14 +28,14 @@ ALGORITHMS: dict[str, tuple[str, str]] = {
     "knn": ("seqil.algorithms.knn", "KNNConfig"),
     "lwl": ("seqil.algorithms.lwl", "LWLConfig"),
     "cr": ("seqil.algorithms.cr", "CRConfig"),
-    "bc-cr": ("seqil.algorithms.cr", "BCCRConfig"),
+    "bc_cr": ("seqil.algorithms.cr", "BCCRConfig"),
     "red": ("seqil.algorithms.red", "REDConfig"),
-    "bc-red": ("seqil.algorithms.red", "BCREDConfig"),
+    "bc_red": ("seqil.algorithms.red", "BCREDConfig"),
     "dril": ("seqil.algorithms.dril", "DRILConfig"),
     "gail": ("seqil.algorithms.gail", "GAILConfig"),
-    "bc-gail": ("seqil.algorithms.gail", "BCGAILConfig"),
+    "bc_gail": ("seqil.algorithms.gail", "BCGAILConfig"),
     "airl": ("seqil.algorithms.airl", "AIRLConfig"),
-    "bc-airl": ("seqil.algorithms.airl", "BCAIRLConfig"),
+    "bc_airl": ("seqil.algorithms.airl", "BCAIRLConfig"),
 }
 
 
@@ -43,8 +43,17 @@ def list_algorithms() -> list[str]:
     return sorted(ALGORITHMS)
 
 
+def canonical_name(name: str) -> str:
+    """The registry's spelling of a learner name: underscores, as in ``bc_rl`` and the
+    recipe files (``bc_gail.yaml``); the talk's ``bc-gail`` is accepted as an alias
+    everywhere a name is read (``--algo``, YAML, study files). Unknown names pass through."""
+    spelled = name.replace("-", "_")
+    return spelled if spelled in ALGORITHMS else name
+
+
 def get_algorithm(name: str) -> tuple[type, Callable[[Any], dict[str, float]]]:
-    """``(config_class, train)`` of the learner ``name``."""
+    """``(config_class, train)`` of the learner ``name`` (``bc-gail`` is ``bc_gail``)."""
+    name = canonical_name(name)
     if name not in ALGORITHMS:
         raise UnknownNameError("algorithm", name, ALGORITHMS)
     module_name, config_name = ALGORITHMS[name]

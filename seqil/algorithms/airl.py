@@ -1,4 +1,4 @@
-"""Adversarial inverse reinforcement learning (airl) and its BC-regularised form (bc-airl) on
+"""Adversarial inverse reinforcement learning (airl) and its BC-regularised form (bc_airl) on
 the token-level MDP (Fu, Luo & Levine 2018, "Learning Robust Rewards with Adversarial
 Inverse Reinforcement Learning", §4 and Alg. 1; docs/design.md §4.11.2).
 
@@ -32,7 +32,7 @@ The policy maximises the paper's reward
 the learnt f plus an entropy bonus (its sum over an output is the discriminator's log-odds
 of expert vs policy for that output).
 
-bc-airl is airl with ``bc_steps`` = 1 (``token_rl``, the schedule of ``bc_rl``).
+bc_airl is airl with ``bc_steps`` = 1 (``token_rl``, the schedule of ``bc_rl``).
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ class AIRLConfig(TokenRLConfig):
 class BCAIRLConfig(AIRLConfig):
     """BC-regularised AIRL: one BC step after every RL step."""
 
-    algo: str = field(default="bc-airl", metadata={"help": "the learner"})
+    algo: str = field(default="bc_airl", metadata={"help": "the learner"})
     bc_steps: int = field(default=1, metadata={"help": "BC steps per cycle (>= 1)"})
 
     def __post_init__(self) -> None:
@@ -202,7 +202,7 @@ def make_reward_model(
 
 
 def train(config: AIRLConfig) -> dict[str, Any]:
-    """Train AIRL (bc_steps = 1: bc-airl); return the dev metrics."""
+    """Train AIRL (bc_steps = 1: bc_airl); return the dev metrics."""
     return train_token_rl(config, make_reward_model)
 
 

@@ -110,6 +110,9 @@ class ImitationConfig(Seq2SeqTrainingArguments):
     )
 
     def __post_init__(self) -> None:
+        from seqil.algorithms import canonical_name
+
+        self.algo = canonical_name(self.algo)  # bc-gail (the talk's spelling) is bc_gail
         if self.task not in list_tasks():
             raise SeqilError(f"task: unknown task {self.task!r}; expected one of {list_tasks()}")
         self.task_kwargs()  # validates the JSON and the option names early

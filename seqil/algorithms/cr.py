@@ -1,11 +1,11 @@
-"""Constant reward (cr) and its BC-regularised form (bc-cr): the control of the talk's study
+"""Constant reward (cr) and its BC-regularised form (bc_cr): the control of the talk's study
 (Brantley, "An Empirical Study of Imitation Learning"; docs/design.md §4.11).
 
 r(s, a) = 1 for every token: the RL update of ``token_rl`` with no information about the
 expert at all. Its reward-to-go is the number of tokens still to come, so with the
 leave-one-out baseline it only separates samples of different lengths — on NER and
 bag-constrained descrambling, where the mask fixes the length, every advantage is 0 and
-cr does not move the policy; on summarisation it pushes towards longer outputs. bc-cr
+cr does not move the policy; on summarisation it pushes towards longer outputs. bc_cr
 interleaves one teacher-forcing step with each RL step, so what it learns comes from the
 BC steps: the talk's point that BC carries the reward-learning methods.
 """
@@ -33,7 +33,7 @@ class CRConfig(TokenRLConfig):
 class BCCRConfig(CRConfig):
     """BC-regularised constant reward: one BC step after every RL step."""
 
-    algo: str = field(default="bc-cr", metadata={"help": "the learner"})
+    algo: str = field(default="bc_cr", metadata={"help": "the learner"})
     bc_steps: int = field(default=1, metadata={"help": "BC steps per cycle (>= 1)"})
 
     def __post_init__(self) -> None:
@@ -70,5 +70,5 @@ def make_reward_model(
 
 
 def train(config: CRConfig) -> dict[str, Any]:
-    """Train with constant reward (bc_steps = 1: bc-cr); return the dev metrics."""
+    """Train with constant reward (bc_steps = 1: bc_cr); return the dev metrics."""
     return train_token_rl(config, make_reward_model)

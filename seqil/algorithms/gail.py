@@ -1,4 +1,4 @@
-"""Generative adversarial imitation learning (gail) and its BC-regularised form (bc-gail) on
+"""Generative adversarial imitation learning (gail) and its BC-regularised form (bc_gail) on
 the token-level MDP (Ho & Ermon 2016, "Generative Adversarial Imitation Learning", Alg. 1;
 docs/design.md §4.11.1).
 
@@ -21,7 +21,7 @@ so on a task whose output length the policy chooses (summarisation) every extra 
 reward: the survival bias of −log D that Kostrikov et al. (2019) discuss; on NER and
 bag-constrained descrambling the mask fixes the length and it plays no part.
 
-bc-gail is gail with ``bc_steps`` = 1: one teacher-forcing step after each RL step, in the
+bc_gail is gail with ``bc_steps`` = 1: one teacher-forcing step after each RL step, in the
 same optimizer (``token_rl``, the schedule of ``bc_rl``).
 
 :class:`AdamReward` — networks plus their Adam optimizer, saved and restored as one flat
@@ -77,7 +77,7 @@ class GAILConfig(TokenRLConfig):
 class BCGAILConfig(GAILConfig):
     """BC-regularised GAIL: one BC step after every RL step."""
 
-    algo: str = field(default="bc-gail", metadata={"help": "the learner"})
+    algo: str = field(default="bc_gail", metadata={"help": "the learner"})
     bc_steps: int = field(default=1, metadata={"help": "BC steps per cycle (>= 1)"})
 
     def __post_init__(self) -> None:
@@ -163,7 +163,7 @@ def make_reward_model(
 
 
 def train(config: GAILConfig) -> dict[str, Any]:
-    """Train GAIL (bc_steps = 1: bc-gail); return the dev metrics."""
+    """Train GAIL (bc_steps = 1: bc_gail); return the dev metrics."""
     return train_token_rl(config, make_reward_model)
 
 

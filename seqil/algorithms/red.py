@@ -1,4 +1,4 @@
-"""Random expert distillation (red) and its BC-regularised form (bc-red) on the token-level
+"""Random expert distillation (red) and its BC-regularised form (bc_red) on the token-level
 MDP (Wang, Ciliberto, Amadori and Demiris 2019, "Random Expert Distillation: Imitation
 Learning via Expert Policy Support Estimation", Alg. 1; docs/design.md §4.11.3).
 
@@ -42,7 +42,7 @@ thousand-fold and that of far pairs tenfold, rewards 1.00 against 0.74 — so wi
 rewards crowd towards 1 and the advantages shrink; ``red_sigma`` (a hand-picked σ, as the
 paper's) or ``normalize_advantages`` counter that.
 
-bc-red is red with ``bc_steps`` = 1: one teacher-forcing step after each RL step, in the
+bc_red is red with ``bc_steps`` = 1: one teacher-forcing step after each RL step, in the
 same optimizer (``token_rl``, the schedule of ``bc_rl``).
 """
 
@@ -120,7 +120,7 @@ class REDConfig(TokenRLConfig):
 class BCREDConfig(REDConfig):
     """BC-regularised RED: one BC step after every RL step."""
 
-    algo: str = field(default="bc-red", metadata={"help": "the learner"})
+    algo: str = field(default="bc_red", metadata={"help": "the learner"})
     bc_steps: int = field(default=1, metadata={"help": "BC steps per cycle (>= 1)"})
 
     def __post_init__(self) -> None:
@@ -363,7 +363,7 @@ def make_reward_model(
 
 
 def train(config: REDConfig) -> dict[str, Any]:
-    """Train with RED's support-estimation reward (bc_steps = 1: bc-red); return the dev
+    """Train with RED's support-estimation reward (bc_steps = 1: bc_red); return the dev
     metrics."""
     return train_token_rl(config, make_reward_model)
 

@@ -165,7 +165,7 @@ def rl_options(**options: Any) -> SimpleNamespace:
 def interleave(step: int, rl_steps: int, bc_steps: int) -> str:
     """``rl`` or ``bc`` for training step ``step``: cycles of ``rl_steps`` RL steps then
     ``bc_steps`` behaviour-cloning (teacher-forcing) steps in the same optimizer — the
-    schedule of ``bc_rl`` and of every bc-X learner (``token_rl``)."""
+    schedule of ``bc_rl`` and of every bc_X learner (``token_rl``)."""
     return "rl" if step % (rl_steps + bc_steps) < rl_steps else "bc"
 
 

@@ -23,7 +23,7 @@ free!"), and it stays per position, so a token-level reward still gets per-token
 
 ``bc_steps`` > 0 interleaves teacher-forcing steps with the RL steps in the same optimizer —
 the pattern ``bc_rl`` has, on the same schedule (``seqil.algorithms.rl.interleave``): the
-talk's bc-X is X with ``bc_steps = 1``.
+talk's bc_X is X with ``bc_steps = 1``.
 """
 
 from __future__ import annotations
@@ -76,7 +76,7 @@ class TokenRLConfig(ImitationConfig):
     rl_steps: int = field(default=1, metadata={"help": "RL steps per cycle (with bc_steps)"})
     bc_steps: int = field(
         default=0,
-        metadata={"help": "teacher-forcing steps after every rl_steps RL steps (bc-X: 1)"},
+        metadata={"help": "teacher-forcing steps after every rl_steps RL steps (bc_X: 1)"},
     )
     reward_learning_rate: float = field(
         default=1e-3, metadata={"help": "Adam learning rate of the learnt reward's networks"}
@@ -449,7 +449,7 @@ def last_checkpoint(output_dir: str | None) -> str | None:
 
 # ---------------------------------------------------------------------- shared by the reward models
 def require_bc_steps(config: TokenRLConfig, plain: str) -> None:
-    """A bc-X config must interleave BC steps (bc_steps >= 1); ``plain`` is X."""
+    """A bc_X config must interleave BC steps (bc_steps >= 1); ``plain`` is X."""
     if config.bc_steps < 1:
         raise SeqilError(
             f"{config.algo} needs bc_steps >= 1 (use {plain} for the RL update alone), "

@@ -127,7 +127,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "PNG figures: per task and aggregated over tasks on normalised scores (0 = a random "
         "allowed-action policy, 1 = the oracle), mean, median, IQM and optimality gap with "
         "stratified-bootstrap 95 %% intervals, performance profiles and the probability that "
-        "bc-X improves on X. Exit status 1 when some cell failed (the report covers the rest).",
+        "bc_X improves on X. Exit status 1 when some cell failed (the report covers the rest).",
     )
     study.add_argument("--config", required=True, help="the study YAML file (studies/*.yaml)")
     study.add_argument("--jobs", type=int, default=None, help="cells at a time (default: config)")

@@ -28,15 +28,15 @@ ALGORITHM_LINES = {
     "lwl": "locally weighted learning: a kernel-weighted vote of the nearest expert states' "
     "actions",
     "cr": "constant reward r = 1 with the token-level policy gradient (the study's control)",
-    "bc-cr": "constant reward, one behaviour-cloning step after every RL step",
+    "bc_cr": "constant reward, one behaviour-cloning step after every RL step",
     "gail": "GAIL (Ho and Ermon 2016): reward −log D(s, a) from a discriminator of policy "
     "against expert state-action pairs",
-    "bc-gail": "GAIL with one behaviour-cloning step after every RL step",
+    "bc_gail": "GAIL with one behaviour-cloning step after every RL step",
     "airl": "AIRL (Fu, Luo and Levine 2018): f = g(s, a) + γ h(s') − h(s), reward f − log π",
-    "bc-airl": "AIRL with one behaviour-cloning step after every RL step",
+    "bc_airl": "AIRL with one behaviour-cloning step after every RL step",
     "red": "random expert distillation (Wang et al. 2019): reward exp(−σ‖f̂(s, a) − f(s, a)‖²) "
     "from a predictor of a fixed random network trained on expert pairs",
-    "bc-red": "random expert distillation with one behaviour-cloning step after every RL step",
+    "bc_red": "random expert distillation with one behaviour-cloning step after every RL step",
     "dril": "DRIL (Brantley, Sun and Henaff 2020): BC steps alternated with policy-gradient "
     "steps on the clipped variance of a bootstrap ensemble",
 }

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from seqil.algorithms import canonical_name
 from seqil.errors import SeqilError
 
 #: The headline (test) metric of each task when the study names none: the per-example
@@ -74,7 +75,7 @@ class LearnerSpec:
     """One learner (a row of the study).
 
     Attributes:
-        name: the row's name (a folder name; ``bc-gail`` pairs with ``gail``).
+        name: the row's name (a folder name; ``bc_gail`` pairs with ``gail``).
         algo: the ``seqil train --algo`` learner; default: ``name``.
         config: the YAML recipe, a path that may hold ``{task}`` (the seqil task) and
             ``{config_dir}``; default ``{config_dir}/<algo>.yaml``.
@@ -250,9 +251,11 @@ def parse_study(raw: Any, *, source: str = "study", **overrides: Any) -> StudyCo
                        f"{', '.join(sorted(_LEARNER_FIELDS))}")  # fmt: skip
         if "name" not in spec:
             raise fail(f"{where}.name", "required")
-        learner_name = _name(spec["name"], f"{where}.name", fail)
-        algo = _name(spec.get("algo", learner_name), f"{where}.algo", fail)
+        # A learner's name in either spelling (bc-gail or bc_gail) is the registry's.
+        learner_name = canonical_name(_name(spec["name"], f"{where}.name", fail))
+        algo = canonical_name(_name(spec.get("algo", learner_name), f"{where}.algo", fail))
         init = spec.get("init")
+        init = None if init is None else canonical_name(_name(init, f"{where}.init", fail))
         config = spec.get("config")
         learners.append(
             LearnerSpec(
@@ -260,7 +263,7 @@ def parse_study(raw: Any, *, source: str = "study", **overrides: Any) -> StudyCo
                 algo=algo,
                 config=None if config is None else _string(config, f"{where}.config", fail),
                 options=_options(spec.get("options") or {}, f"{where}.options", fail),
-                init=None if init is None else _name(init, f"{where}.init", fail),
+                init=init,
             )
         )
     _check_unique([t.name for t in tasks], "tasks", fail)

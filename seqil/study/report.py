@@ -12,7 +12,7 @@ each share of the demonstrations (docs/design.md §11.1):
 - aggregated over tasks on normalised scores: mean, median, IQM and optimality gap with
   stratified-bootstrap intervals (rliable: Agarwal et al. 2021, "Deep RL at the Edge of the
   Statistical Precipice"), performance profiles (the share of runs above each normalised
-  score τ), and the probability of improvement P(X > Y) of every ``bc-X`` over ``X`` and of
+  score τ), and the probability of improvement P(X > Y) of every ``bc_X`` over ``X`` and of
   every learner over ``bc``.
 
 The statistics are rliable's (``rliable.metrics``, ``rliable.library``), not re-derived;
@@ -336,16 +336,18 @@ def _condition(
 
 
 def _pairs(names: Sequence[str]) -> list[tuple[str, str, str]]:
-    """(X, Y, kind): every ``bc-X`` over its ``X``; every other ``bc-X`` over ``bc-cr``, the
-    control (on a fixed-length task cr's reward is constant, so bc-cr is BC at half the BC
-    steps: a bc-X at or below it says X's RL half adds nothing or hurts); then every
+    """(X, Y, kind): every ``bc_X`` over its ``X``; every other ``bc_X`` over ``bc_cr``, the
+    control (on a fixed-length task cr's reward is constant, so bc_cr is BC at half the BC
+    steps: a bc_X at or below it says X's RL half adds nothing or hurts); then every
     learner over ``bc``."""
     present = set(names)
-    pairs = [(n, n[3:], "bc-X over X") for n in names if n.startswith("bc-") and n[3:] in present]
-    if "bc-cr" in present:
-        pairs += [
-            (n, "bc-cr", "bc-X over bc-cr") for n in names if n.startswith("bc-") and n != "bc-cr"
-        ]
+    from seqil.algorithms import ALGORITHMS
+
+    # bc_X: a BC-regularised form of a learner X (bc_rl, a sequence-level learner, is not).
+    bc_x = [n for n in names if n.startswith("bc_") and (n[3:] in present or n[3:] in ALGORITHMS)]
+    pairs = [(n, n[3:], "bc_X over X") for n in bc_x if n[3:] in present]
+    if "bc_cr" in present:
+        pairs += [(n, "bc_cr", "bc_X over bc_cr") for n in bc_x if n != "bc_cr"]
     if "bc" in present:
         pairs += [(n, "bc", "X over bc") for n in names if n != "bc"]
     return pairs

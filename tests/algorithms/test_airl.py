@@ -1,6 +1,6 @@
-"""AIRL and bc-airl (Fu, Luo & Levine 2018) on the shared token-level RL update: f, D, the
+"""AIRL and bc_airl (Fu, Luo & Levine 2018) on the shared token-level RL update: f, D, the
 loss and the reward by hand (terminal h = 0 included), that the discriminator separates
-pair sets, and a short bc-airl run through the CLI."""
+pair sets, and a short bc_airl run through the CLI."""
 
 from __future__ import annotations
 
@@ -182,14 +182,14 @@ def test_bc_airl_trains_through_the_cli_and_evaluates(tmp_path: Path, monkeypatc
         return original_update(self, expert, policy)
 
     monkeypatch.setattr(AIRLDiscriminator, "update", spy)
-    out = tmp_path / "bc-airl"
+    out = tmp_path / "bc_airl"
     args = [
         "--task", "descramble", "--output-dir", str(out), "--max-train-examples", "32",
         "--max-eval-examples", "8", "--per-device-train-batch-size", "8", "--max-steps", "4",
         "--samples-per-source", "2", "--logging-steps", "2", "--learning-rate", "0.01",
         "--reward-hidden", "16", "--discount", "0.9", "--disable-tqdm", "true", "--seed", "0",
     ]  # fmt: skip
-    assert main(["train", "--algo", "bc-airl", *args]) == 0
+    assert main(["train", "--algo", "bc_airl", *args]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["train_steps"] == 4 and math.isfinite(metrics["final_reward"])
     saved = load_file(str(out / REWARD_MODEL_FILE))
@@ -207,8 +207,8 @@ def test_bc_airl_trains_through_the_cli_and_evaluates(tmp_path: Path, monkeypatc
         assert entry["bc_step"] == 0.5  # one RL, one BC step per logging window
         for key in ("loss", "expert_accuracy", "policy_accuracy", "reward", "expert_reward"):
             assert math.isfinite(entry[f"reward_model/{key}"]), (key, entry)
-    config_class, _ = get_algorithm("bc-airl")
-    initial = prepare(parse_config(config_class, args, algo="bc-airl")).model.state_dict()
+    config_class, _ = get_algorithm("bc_airl")
+    initial = prepare(parse_config(config_class, args, algo="bc_airl")).model.state_dict()
     trained = load_model(str(out)).state_dict()
     moved = [not torch.equal(initial[k], trained[k]) for k in initial]
     assert sum(moved) > len(moved) // 2, (sum(moved), len(moved))
@@ -222,7 +222,7 @@ def test_bad_options_are_one_line_errors(tmp_path: Path, capsys) -> None:
     from seqil.cli.main import main
 
     for algo, bad, message in [
-        ("bc-airl", ["--bc-steps", "0"], "bc-airl needs bc_steps >= 1"),
+        ("bc_airl", ["--bc-steps", "0"], "bc_airl needs bc_steps >= 1"),
         ("airl", ["--discount", "1.5"], "discount must be in"),
         ("airl", ["--reward-updates", "0"], "reward_updates must be > 0"),
     ]:

@@ -148,3 +148,24 @@ def test_a_bad_command_line_value_is_one_line(tmp_path: Path) -> None:
     with pytest.raises(SeqilError, match="argument --rounds: invalid int value: '2.5'") as info:
         parse_config(config_class, ["--rounds", "2.5", "--output-dir", str(tmp_path)])
     assert "\n" not in str(info.value) and "--help" in str(info.value)
+
+
+def test_one_spelling_of_learner_names_and_the_other_as_an_alias(tmp_path: Path) -> None:
+    """Names used to mix bc-gail with bc_rl; the registry spells them with underscores and
+    reads the talk's dashes wherever a name is read."""
+    from seqil.algorithms import canonical_name
+    from seqil.study.config import parse_study
+
+    assert all("-" not in name for name in list_algorithms())
+    assert {"bc_gail", "bc_airl", "bc_cr", "bc_red", "bc_rl"} <= set(list_algorithms())
+    assert canonical_name("bc-gail") == "bc_gail" and canonical_name("bc-rl") == "bc_rl"
+    assert canonical_name("my-variant") == "my-variant"  # a row label passes through
+    assert get_algorithm("bc-gail") == get_algorithm("bc_gail")
+    config_class, _ = get_algorithm("bc-red")
+    config = parse_config(config_class, ["--output-dir", str(tmp_path)], algo="bc-red")
+    assert config.algo == "bc_red"
+    study = parse_study(
+        {"output_dir": str(tmp_path), "tasks": {"descramble": None},
+         "learners": ["bc", {"name": "bc-gail", "init": "bc"}, "gail"], "seeds": [0]},
+    )  # fmt: skip
+    assert [(lr.name, lr.algo) for lr in study.learners][1] == ("bc_gail", "bc_gail")

@@ -1,4 +1,4 @@
-"""GAIL and bc-gail (Ho & Ermon 2016) on the shared token-level RL update: the discriminator's
+"""GAIL and bc_gail (Ho & Ermon 2016) on the shared token-level RL update: the discriminator's
 loss and reward by hand, that it learns to separate pair sets, that its state (networks and
 Adam) round-trips and resumes with the run, and a short run through the CLI."""
 
@@ -247,13 +247,13 @@ def test_bad_options_are_one_line_errors(tmp_path: Path, capsys) -> None:
     for algo, bad, message in [
         ("gail", ["--reward-hidden", "0"], "reward_hidden must be > 0"),
         ("gail", ["--reward-learning-rate", "-1"], "reward_learning_rate must be > 0"),
-        ("bc-gail", ["--bc-steps", "0"], "bc-gail needs bc_steps >= 1"),
+        ("bc_gail", ["--bc-steps", "0"], "bc_gail needs bc_steps >= 1"),
         ("gail", ["--samples-per-source", "1"], "samples_per_source must be >= 2"),
     ]:
         code = main(["train", "--algo", algo, "--output-dir", str(tmp_path / algo), *bad])
         assert code == 2
         err = capsys.readouterr().err.strip()
         assert message in err and "\n" not in err, err
-    bc_class, _ = get_algorithm("bc-gail")
-    config = parse_config(bc_class, ["--output-dir", str(tmp_path)], algo="bc-gail")
-    assert (config.algo, config.bc_steps, config.rl_steps) == ("bc-gail", 1, 1)
+    bc_class, _ = get_algorithm("bc_gail")
+    config = parse_config(bc_class, ["--output-dir", str(tmp_path)], algo="bc_gail")
+    assert (config.algo, config.bc_steps, config.rl_steps) == ("bc_gail", 1, 1)

@@ -1,6 +1,6 @@
 """RED (Wang et al. 2019): the reward exp(−σ‖f̂ − f‖²) by hand, σ's first-update rule,
 support estimation (the predictor learns the expert's pairs, not far-away ones), the saved
-state, and `seqil train --algo red` / `bc-red` through the CLI on the embedded
+state, and `seqil train --algo red` / `bc_red` through the CLI on the embedded
 descrambling data."""
 
 from __future__ import annotations
@@ -142,7 +142,7 @@ def test_the_saved_state_restores_networks_sigma_and_adam(tmp_path: Path) -> Non
         (REDConfig, ["--red-output-dim", "0"], "red_output_dim must be >= 1"),
         (REDConfig, ["--red-sigma", "0"], "red_sigma must be > 0"),
         (REDConfig, ["--red-sigma", "nan"], "red_sigma must be > 0"),
-        (BCREDConfig, ["--bc-steps", "0"], "bc-red needs bc_steps >= 1"),
+        (BCREDConfig, ["--bc-steps", "0"], "bc_red needs bc_steps >= 1"),
     ],
 )
 def test_bad_options_are_clear_errors(config_class, args, message, tmp_path: Path) -> None:
@@ -164,19 +164,19 @@ def test_train_and_evaluate_through_the_cli(tmp_path: Path, capsys) -> None:
     from seqil.algorithms.setup import prepare
     from seqil.cli.main import main
 
-    out = tmp_path / "bc-red"
-    assert main(["train", "--algo", "bc-red", "--output-dir", str(out), *TINY]) == 0
+    out = tmp_path / "bc_red"
+    assert main(["train", "--algo", "bc_red", "--output-dir", str(out), *TINY]) == 0
     logged = capsys.readouterr().out
     for name in ("expert_error", "policy_error", "expert_reward", "sigma"):
         assert f"'reward_model/{name}'" in logged, name
-    assert "'bc_step': '1'" in logged  # the BC steps of bc-red
+    assert "'bc_step': '1'" in logged  # the BC steps of bc_red
     assert {"reward_model.safetensors", "reward_model.json", "metrics.json", "README.md"} <= {
         p.name for p in out.iterdir()
     }
     state = load_file(str(out / "reward_model.safetensors"))
     assert math.isfinite(float(state["sigma"][0])) and float(state["sigma"][0]) > 0
-    assert json.loads((out / "reward_model.json").read_text())["algo"] == "bc-red"
-    assert json.loads((out / "config.seqil.json").read_text())["algo"] == "bc-red"
+    assert json.loads((out / "reward_model.json").read_text())["algo"] == "bc_red"
+    assert json.loads((out / "config.seqil.json").read_text())["algo"] == "bc_red"
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["reward_prefit_steps"] > 0 and metrics["train_steps"] == 4  # counted apart
     assert "'reward_model/prefit_held_out_reward'" in logged

@@ -195,7 +195,7 @@ def test_one_encoder_pass_of_b_rows_serves_the_decode_and_the_scoring_pass(
 
 def test_cr_leaves_a_fixed_length_task_unchanged_and_bc_cr_learns(tmp_path: Path) -> None:
     """NER's mask fixes every output's length, so r = 1 gives every sample the same return:
-    zero advantages, zero gradients — cr's RL steps cannot move the weights; bc-cr's BC
+    zero advantages, zero gradients — cr's RL steps cannot move the weights; bc_cr's BC
     steps do. (A control that fails if the baseline or the mask were wrong.)"""
     from seqil.algorithms.cr import train
     from seqil.models import load_model
@@ -207,7 +207,7 @@ def test_cr_leaves_a_fixed_length_task_unchanged_and_bc_cr_learns(tmp_path: Path
     assert metrics["train_steps"] == 3
     after = load_model(config.output_dir).state_dict()
     assert all(torch.equal(initial[k], after[k]) for k in initial)
-    bc_config, _ = _prepared("ner", tmp_path, "bc-cr", common)
+    bc_config, _ = _prepared("ner", tmp_path, "bc_cr", common)
     train(bc_config)
     moved = load_model(bc_config.output_dir).state_dict()
     assert any(not torch.equal(initial[k], moved[k]) for k in initial)
@@ -234,9 +234,9 @@ def test_reward_model_round_trips_and_bad_options_are_clear(tmp_path: Path) -> N
     ]:
         with pytest.raises(SeqilError, match=message):
             parse_config(config_class, ["--output-dir", str(tmp_path), *bad], algo="cr")
-    with pytest.raises(SeqilError, match="bc-cr needs bc_steps >= 1"):
-        bc_class, _ = get_algorithm("bc-cr")
-        parse_config(bc_class, ["--output-dir", str(tmp_path), "--bc-steps", "0"], algo="bc-cr")
+    with pytest.raises(SeqilError, match="bc_cr needs bc_steps >= 1"):
+        bc_class, _ = get_algorithm("bc_cr")
+        parse_config(bc_class, ["--output-dir", str(tmp_path), "--bc-steps", "0"], algo="bc_cr")
 
 
 class CapturingReward(FixedReward):

@@ -10,8 +10,8 @@ from seqil.errors import SeqilError
 from seqil.study.config import DEFAULT_METRICS, load_study, parse_study
 
 ROOT = Path(__file__).resolve().parents[2]
-TALK_LEARNERS = ["bc", "knn", "lwl", "cr", "bc-cr", "gail", "bc-gail", "airl", "bc-airl",
-                 "red", "bc-red", "dril"]  # fmt: skip
+TALK_LEARNERS = ["bc", "knn", "lwl", "cr", "bc_cr", "gail", "bc_gail", "airl", "bc_airl",
+                 "red", "bc_red", "dril"]  # fmt: skip
 
 
 def minimal(**changes):

@@ -80,9 +80,9 @@ def test_normalisation() -> None:
 # ---------------------------------------------------------------------- the whole report
 RAW = {  # task -> learner -> score per seed
     "descramble": {"bc": [0.40, 0.42, 0.44], "gail": [0.20, 0.25, 0.30],
-                   "bc-gail": [0.45, 0.47, 0.50]},
+                   "bc_gail": [0.45, 0.47, 0.50]},
     "ner": {"bc": [0.05, 0.06, 0.04], "gail": [0.01, 0.02, 0.00],
-            "bc-gail": [0.06, 0.07, 0.05]},
+            "bc_gail": [0.06, 0.07, 0.05]},
 }  # fmt: skip
 ANCHORS = {  # random 0.1 / oracle 0.9 on descramble; on NER BC never beats the trivial policy
     "descramble": {"random": 0.1, "oracle": 0.9, "trivial": ("source order copied", 0.15)},
@@ -94,7 +94,7 @@ METRIC = {"descramble": "token_kendall_tau", "ner": "span_f1"}
 def fake_study(tmp_path: Path, skip: set[str] = frozenset()):
     config = parse_study(
         {"output_dir": str(tmp_path), "tasks": {"descramble": None, "ner": None},
-         "learners": ["bc", "gail", "bc-gail"], "seeds": [0, 1, 2], "bootstrap_reps": 300,
+         "learners": ["bc", "gail", "bc_gail"], "seeds": [0, 1, 2], "bootstrap_reps": 300,
          "improvement_reps": 200, "profile_reps": 100},
     )  # fmt: skip
     cells = plan(config, check=False)
@@ -156,8 +156,8 @@ def test_report_on_synthetic_scores(tmp_path: Path) -> None:
         np.median(matrix.mean(axis=0))
     )
     pairs = {(p["x"], p["y"]): p for p in condition["improvement"]}
-    assert list(pairs) == [("bc-gail", "gail"), ("gail", "bc"), ("bc-gail", "bc")]
-    assert pairs["bc-gail", "gail"]["point"] == 1.0  # every bc-gail run above every gail run
+    assert list(pairs) == [("bc_gail", "gail"), ("gail", "bc"), ("bc_gail", "bc")]
+    assert pairs["bc_gail", "gail"]["point"] == 1.0  # every bc_gail run above every gail run
     assert pairs["gail", "bc"]["point"] == 0.0
     profiles = condition["profiles"]
     assert profiles["tau"][0] <= 0 and profiles["tau"][-1] >= 1
@@ -165,7 +165,7 @@ def test_report_on_synthetic_scores(tmp_path: Path) -> None:
     text = to_markdown(report)
     assert "| descramble | token_kendall_tau | 0.1 |" in text
     assert "**NO**: comparisons on this task say little" in text
-    assert "| bc-gail | gail | 1.000 [1.000, 1.000] | bc-X over X |" in text
+    assert "| bc_gail | gail | 1.000 [1.000, 1.000] | bc_X over X |" in text
 
 
 def test_few_seed_statistics_say_what_they_are(tmp_path: Path) -> None:
@@ -212,12 +212,12 @@ def test_bc_has_learnt_only_if_every_seed_clears_the_floor() -> None:
 def test_every_bc_x_is_also_compared_with_the_bc_cr_control() -> None:
     from seqil.study.report import _pairs
 
-    pairs = _pairs(["bc", "cr", "bc-cr", "gail", "bc-gail", "bc-red"])
-    assert ("bc-gail", "bc-cr", "bc-X over bc-cr") in pairs
-    assert ("bc-red", "bc-cr", "bc-X over bc-cr") in pairs
-    assert not any(x == "bc-cr" and y == "bc-cr" for x, y, _ in pairs)
-    assert ("bc-gail", "gail", "bc-X over X") in pairs and ("gail", "bc", "X over bc") in pairs
-    assert not any(y == "bc-cr" for _, y, _ in _pairs(["bc", "gail", "bc-gail"]))
+    pairs = _pairs(["bc", "cr", "bc_cr", "gail", "bc_gail", "bc_red"])
+    assert ("bc_gail", "bc_cr", "bc_X over bc_cr") in pairs
+    assert ("bc_red", "bc_cr", "bc_X over bc_cr") in pairs
+    assert not any(x == "bc_cr" and y == "bc_cr" for x, y, _ in pairs)
+    assert ("bc_gail", "gail", "bc_X over X") in pairs and ("gail", "bc", "X over bc") in pairs
+    assert not any(y == "bc_cr" for _, y, _ in _pairs(["bc", "gail", "bc_gail"]))
 
 
 def test_a_learner_missing_a_task_is_left_out_of_the_aggregate(tmp_path: Path) -> None:
@@ -228,7 +228,7 @@ def test_a_learner_missing_a_task_is_left_out_of_the_aggregate(tmp_path: Path) -
     assert condition["aggregate"]["excluded"] == {"gail": "no finished cell on ner"}
     aggregate = {row["name"]: row for row in condition["aggregate"]["learners"]}
     assert aggregate["bc"]["seeds"] == [0, 1]  # seed 2 is not finished on every task
-    assert [p["x"] for p in condition["improvement"]] == ["bc-gail"]
+    assert [p["x"] for p in condition["improvement"]] == ["bc_gail"]
     assert report["cells"]["not_run"] == 4
 
 
