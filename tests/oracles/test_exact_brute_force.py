@@ -188,3 +188,27 @@ def test_brute_force_bound_is_not_binding() -> None:
                 )
                 q = brute_force(name, options, 0, tuple(prefix), tuple(reference))[token]
                 assert math.isclose(longer, q, abs_tol=ATOL), (name, prefix, reference, token)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    prefix=st.lists(st.integers(1, OUTSIDE), max_size=6),
+    reference=st.lists(st.integers(1, 3), min_size=1, max_size=5),
+)
+def test_rouge_l_f1_never_stops_while_copying_the_reference_would_pay(prefix, reference) -> None:
+    """Why the exact ROUGE-L F1 expert (the one DAgger and AggreVaTe learn summarisation
+    from) almost never says EOS at a summariser's own states: appending the whole reference
+    to a prefix of n tokens with LCS L makes the LCS m, so F goes from 2L / (n + m) to at
+    least 2m / (n + 2m), which is larger whenever L (n + 2m) < m (n + m) — for n = m,
+    whenever L < 2m / 3, far above a tiny summariser's LCS. EOS is then never optimal."""
+    from seqil.oracles.rouge import lcs_length
+
+    eos = 0
+    oracle = get_oracle("rouge_l", eos_id=eos)
+    n, m, lcs = len(prefix), len(reference), lcs_length(prefix, reference)
+    stop = 2 * lcs / (n + m)
+    copied = 2 * lcs_length([*prefix, *reference], reference) / (n + 2 * m)
+    assert copied >= 2 * m / (n + 2 * m) - 1e-12
+    if lcs * (n + 2 * m) < m * (n + m):
+        assert copied > stop
+        assert eos not in oracle.optimal_actions(prefix, reference)
