@@ -41,6 +41,7 @@ from transformers import TrainerCallback
 from seqil.algorithms.config import ImitationConfig
 from seqil.algorithms.features import StateFeatures
 from seqil.algorithms.rl import (
+    RLCollator,
     encode_sources,
     interleave,
     masked_log_probs,
@@ -236,6 +237,11 @@ class TokenRLObjective:
         # False: the decode and the scoring pass each encode the B·k rows themselves (the
         # reference tests/algorithms/test_token_rl.py compares the shared pass against).
         self.share_encoder = True
+        # The expert pairs' features, per training example: the feature model is frozen and
+        # an example's reference never changes, so φ along it is computed once, not at
+        # every RL step (False: recompute, the reference the cache is tested against).
+        self.cache_expert_features = True
+        self._expert_features: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
     def pop_stats(self) -> dict[str, float]:
         out = {k: sum(v) / len(v) for k, v in self.stats.items() if v}
@@ -268,6 +274,55 @@ class TokenRLObjective:
             states = actions.new_zeros((batch, steps + 1, 0), dtype=torch.float)
             pairs = actions.new_zeros((batch, steps, 0), dtype=torch.float)
         if log_probs is None and self.reward_model.uses_policy_log_probs:
+            with torch.no_grad(), sampler_mode(model):
+                log_probs, _ = self._log_probs(model, input_ids, attention, actions)
+        return PairBatch(
+            input_ids=input_ids,
+            attention_mask=attention,
+            actions=actions,
+            mask=mask,
+            states=states,
+            pairs=pairs,
+            log_probs=None if log_probs is None else log_probs.detach(),
+        )
+
+    def expert_batch(
+        self,
+        model: Any,
+        input_ids: torch.Tensor,
+        attention: torch.Tensor,
+        labels: torch.Tensor,
+        mask: torch.Tensor,
+        index: Any = None,
+    ) -> PairBatch:
+        """The expert's ``PairBatch`` (the references, valid where ``mask``), its features
+        read from the per-example cache when the batch carries example indices."""
+        uses_features = getattr(self.reward_model, "uses_features", True)
+        if index is None or not self.cache_expert_features or not uses_features:
+            return self.pair_batch(model, input_ids, attention, labels, mask)
+        rows = [int(i) for i in torch.as_tensor(index).tolist()]
+        missing = [b for b, row in enumerate(rows) if row not in self._expert_features]
+        if missing:
+            fresh = self.pair_batch(model, input_ids, attention, labels, mask)
+            lengths = mask.sum(1).tolist()
+            for b in missing:
+                n = int(lengths[b])
+                self._expert_features[rows[b]] = (
+                    fresh.states[b, : n + 1].detach().cpu(),
+                    fresh.pairs[b, :n].detach().cpu(),
+                )
+            if len(missing) == len(rows):
+                return fresh
+        actions = torch.where(mask, labels, torch.full_like(labels, self.prepared.pad_id))
+        steps, device = labels.shape[1], input_ids.device
+        cached = [self._expert_features[row] for row in rows]
+        states = torch.zeros((len(rows), steps + 1, cached[0][0].shape[-1]), device=device)
+        pairs = torch.zeros((len(rows), steps, cached[0][1].shape[-1]), device=device)
+        for b, (row_states, row_pairs) in enumerate(cached):
+            states[b, : row_states.shape[0]] = row_states.to(device)
+            pairs[b, : row_pairs.shape[0]] = row_pairs.to(device)
+        log_probs = None
+        if self.reward_model.uses_policy_log_probs:
             with torch.no_grad(), sampler_mode(model):
                 log_probs, _ = self._log_probs(model, input_ids, attention, actions)
         return PairBatch(
@@ -345,7 +400,7 @@ class TokenRLObjective:
 
         # 3. Reward model: update on expert vs policy pairs, then score the samples.
         expert_mask = labels != IGNORE_INDEX
-        expert = self.pair_batch(model, input_ids, attention, labels, expert_mask)
+        expert = self.expert_batch(model, input_ids, attention, labels, expert_mask, index)
         policy = self.pair_batch(model, sources, source_mask, tokens, live, picked.detach())
         for _ in range(config.reward_updates):
             for name, value in self.reward_model.update(expert, policy).items():
@@ -585,9 +640,12 @@ def train_token_rl(config: TokenRLConfig, make_reward_model: RewardModelFactory)
     reward_model = make_reward_model(prepared, config, features)
     objective = TokenRLObjective(prepared, config, reward_model, features)
     dataset = prepared.train.select_columns(["input_ids", "labels"])
+    # Each row's index travels with it, for the expert-feature cache.
+    dataset = dataset.add_column("example_index", list(range(len(dataset))))
     trainer = make_trainer(
         prepared,
         dataset,
+        data_collator=RLCollator(prepared.pad_id),
         loss_hook=rl_loss_hook(objective),
         log_providers=[objective.pop_stats],
         callbacks=[RewardModelCheckpoint(objective)],

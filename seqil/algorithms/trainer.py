@@ -151,7 +151,7 @@ def make_trainer(
         model=prepared.model,
         args=args or prepared.config,
         train_dataset=train_dataset,
-        data_collator=Collator(prepared.pad_id),
+        data_collator=kwargs.pop("data_collator", None) or Collator(prepared.pad_id),
         processing_class=prepared.tokenizer,
         callbacks=callbacks,
         eos_id=prepared.eos_id,

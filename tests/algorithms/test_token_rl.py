@@ -433,3 +433,41 @@ def test_the_reward_factories_pass_their_options_on(tmp_path: Path) -> None:
     built = red.make_reward_model(prepared, config, features)
     assert built.sigma == pytest.approx(2.5)
     assert built.target[-1].out_features == 5
+
+
+def test_the_expert_pairs_features_come_from_a_per_example_cache(tmp_path: Path) -> None:
+    """The frozen features along a reference are computed once per training example: a
+    later batch holding it in another position (other padding) gets the same states and
+    pairs as a fresh computation, and the feature model is not run for cached rows."""
+    from seqil.algorithms.data import Collator
+
+    config, prepared = _prepared("descramble", tmp_path, extra=("--samples-per-source", "2"))
+    model = prepared.model.train()
+    reward = CapturingReward()
+    features = StateFeatures(model, prepared.pad_id)
+    objective = TokenRLObjective(prepared, config, reward, features)
+    rows = list(prepared.train.select(range(4)))
+    first = Collator(prepared.pad_id)(rows[:2])
+    objective.loss(model, first, torch.tensor([0, 1]), 0)
+    assert set(objective._expert_features) == {0, 1}
+    calls = []
+    handle = features.model.register_forward_hook(lambda *args: calls.append(1))
+    again = Collator(prepared.pad_id)([rows[1], rows[0]])  # cached rows only, swapped
+    objective.loss(model, again, torch.tensor([1, 0]), 1)
+    assert len(calls) == 1  # the samples' pairs only: the expert's came from the cache
+    cached = reward.seen[-1]
+    objective.cache_expert_features = False
+    objective.loss(model, again, torch.tensor([1, 0]), 2)
+    handle.remove()
+    assert len(calls) == 3  # uncached: the expert's pass and the samples' again
+    fresh = objective.expert_batch(
+        model, again["input_ids"], again["attention_mask"], again["labels"],
+        again["labels"] != -100,
+    )  # fmt: skip
+    mask = fresh.mask
+    assert torch.equal(cached.mask, mask) and torch.equal(cached.actions, fresh.actions)
+    assert torch.allclose(cached.pairs[mask], fresh.pairs[mask], atol=1e-5)
+    lengths = mask.sum(1)
+    for b in range(2):
+        n = int(lengths[b])
+        assert torch.allclose(cached.states[b, : n + 1], fresh.states[b, : n + 1], atol=1e-5)
