@@ -6,8 +6,11 @@ tests that need them skip with a message where the folder is absent.
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import sys
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 
@@ -31,3 +34,16 @@ def data_dir() -> Path:
     if path is None:
         pytest.skip("real data not found: set SEQIL_DATA_DIR or place it at ../shared/data")
     return path
+
+
+def load_script(relative: str) -> ModuleType:
+    """A repository script (``benchmarks/…``, ``tasks/…``) imported as a module, for tests
+    of its functions; registered in ``sys.modules`` so its dataclasses resolve."""
+    path = REPO_ROOT / relative
+    name = "script_" + path.stem
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
