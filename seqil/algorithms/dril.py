@@ -344,9 +344,7 @@ class EnsembleDisagreement:
             "policy_variance": float(masked_mean(policy_var, policy.mask)),
             "expert_cost": float(masked_mean(expert_cost, expert.mask)),
             "policy_cost": float(masked_mean(policy_cost, policy.mask)),
-            "threshold": float(self.thresholds(policy.actions)[policy.mask].mean())
-            if policy.mask.any()
-            else 0.0,
+            "threshold": float(masked_mean(self.thresholds(policy.actions), policy.mask)),
         }
 
     @torch.no_grad()

@@ -263,10 +263,14 @@ class TokenRLObjective:
         actions: torch.Tensor,
         mask: torch.Tensor,
         log_probs: torch.Tensor | None = None,
+        features: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> PairBatch:
-        """The ``PairBatch`` of action sequences ``actions`` [B, T] (valid where ``mask``)."""
+        """The ``PairBatch`` of action sequences ``actions`` [B, T] (valid where ``mask``);
+        ``features``: its (states, pairs) when the caller has them (the expert cache)."""
         actions = torch.where(mask, actions, torch.full_like(actions, self.prepared.pad_id))
-        if getattr(self.reward_model, "uses_features", True):
+        if features is not None:
+            states, pairs = features
+        elif getattr(self.reward_model, "uses_features", True):
             states = self.features.states(input_ids, attention, actions)
             pairs = self.features.pairs(states, actions)
         else:
@@ -275,7 +279,7 @@ class TokenRLObjective:
             pairs = actions.new_zeros((batch, steps, 0), dtype=torch.float)
         if log_probs is None and self.reward_model.uses_policy_log_probs:
             with torch.no_grad(), sampler_mode(model):
-                log_probs, _ = self._log_probs(model, input_ids, attention, actions)
+                log_probs, _, _ = self._log_probs(model, input_ids, attention, actions)
         return PairBatch(
             input_ids=input_ids,
             attention_mask=attention,
@@ -301,19 +305,13 @@ class TokenRLObjective:
         if index is None or not self.cache_expert_features or not uses_features:
             return self.pair_batch(model, input_ids, attention, labels, mask)
         rows = [int(i) for i in torch.as_tensor(index).tolist()]
-        missing = [b for b, row in enumerate(rows) if row not in self._expert_features]
-        if missing:
+        if any(row not in self._expert_features for row in rows):
             fresh = self.pair_batch(model, input_ids, attention, labels, mask)
-            lengths = mask.sum(1).tolist()
-            for b in missing:
-                n = int(lengths[b])
-                self._expert_features[rows[b]] = (
-                    fresh.states[b, : n + 1].detach().cpu(),
-                    fresh.pairs[b, :n].detach().cpu(),
+            for b, n in enumerate(mask.sum(1).tolist()):
+                self._expert_features.setdefault(
+                    rows[b], (fresh.states[b, : n + 1].cpu(), fresh.pairs[b, :n].cpu())
                 )
-            if len(missing) == len(rows):
-                return fresh
-        actions = torch.where(mask, labels, torch.full_like(labels, self.prepared.pad_id))
+            return fresh
         steps, device = labels.shape[1], input_ids.device
         cached = [self._expert_features[row] for row in rows]
         states = torch.zeros((len(rows), steps + 1, cached[0][0].shape[-1]), device=device)
@@ -321,19 +319,7 @@ class TokenRLObjective:
         for b, (row_states, row_pairs) in enumerate(cached):
             states[b, : row_states.shape[0]] = row_states.to(device)
             pairs[b, : row_pairs.shape[0]] = row_pairs.to(device)
-        log_probs = None
-        if self.reward_model.uses_policy_log_probs:
-            with torch.no_grad(), sampler_mode(model):
-                log_probs, _ = self._log_probs(model, input_ids, attention, actions)
-        return PairBatch(
-            input_ids=input_ids,
-            attention_mask=attention,
-            actions=actions,
-            mask=mask,
-            states=states,
-            pairs=pairs,
-            log_probs=None if log_probs is None else log_probs.detach(),
-        )
+        return self.pair_batch(model, input_ids, attention, labels, mask, features=(states, pairs))
 
     def _log_probs(
         self,
@@ -342,9 +328,9 @@ class TokenRLObjective:
         attention: torch.Tensor,
         actions: torch.Tensor,
         encoded: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, Any]:
-        """(log π(a_t | s_t) [B, T] under the task mask, the model outputs); ``encoded``:
-        the encoder's states over ``input_ids``, when the caller has them.
+    ) -> tuple[torch.Tensor, torch.Tensor, Any]:
+        """(log π(a_t | s_t) [B, T], log π(· | s_t) [B, T, V], the model outputs) under the
+        task mask; ``encoded``: the encoder's states over ``input_ids``, if the caller has them.
 
         π is the distribution the samples are drawn from, softmax(z / τ) with τ =
         ``sample_temperature``: the REINFORCE gradient and AIRL's D = e^f / (e^f + π) need
@@ -359,8 +345,7 @@ class TokenRLObjective:
         if self.config.sample_temperature != 1.0:
             logits = logits / self.config.sample_temperature
         picked, distribution = masked_log_probs(logits, actions, allowed.to(logits.device))
-        self.last_distribution = distribution
-        return picked, outputs
+        return picked, distribution, outputs
 
     def loss(
         self, model: Any, inputs: dict[str, Any], index: Any, step: int
@@ -396,7 +381,9 @@ class TokenRLObjective:
 
         # 2. The policy's log-probabilities under the sampler's mode (gradients kept).
         with sampler_mode(model):
-            picked, outputs = self._log_probs(model, sources, source_mask, tokens, encoded)
+            picked, distribution, outputs = self._log_probs(
+                model, sources, source_mask, tokens, encoded
+            )
 
         # 3. Reward model: update on expert vs policy pairs, then score the samples.
         expert_mask = labels != IGNORE_INDEX
@@ -421,7 +408,7 @@ class TokenRLObjective:
         if entropy_coef > 0:
             # GAIL's −λH(π): the mean entropy of π(· | s_t) over the sampled states, under
             # the sampler's distribution (the scoring pass above), with its gradient.
-            entropy = policy_entropy(self.last_distribution)
+            entropy = policy_entropy(distribution)
             loss = loss - entropy_coef * masked_mean(entropy, live)
             self.stats["entropy"].append(float(masked_mean(entropy.detach(), live)))
 

@@ -273,8 +273,8 @@ class _Spy:
             monkeypatch.setattr(rl, name, wrapper)
 
 
-def _eval_log_probs(prepared, batch, tokens, allowed) -> torch.Tensor:
-    """log π(tokens) of the sampler's policy: eval mode (no dropout), the same mask."""
+def _eval_logits(prepared, batch, tokens) -> torch.Tensor:
+    """The sampler's logits of ``tokens`` teacher-forced: eval mode (no dropout)."""
     model = prepared.model
     start = torch.full((tokens.shape[0], 1), prepared.pad_id, dtype=torch.long)
     was_training = model.training
@@ -285,7 +285,12 @@ def _eval_log_probs(prepared, batch, tokens, allowed) -> torch.Tensor:
             decoder_input_ids=torch.cat([start, tokens[:, :-1]], dim=1),
         ).logits  # fmt: skip
     model.train(was_training)
-    return masked_log_probs(logits, tokens, allowed)[0]
+    return logits
+
+
+def _eval_log_probs(prepared, batch, tokens, allowed) -> torch.Tensor:
+    """log π(tokens) of the sampler's policy: eval mode (no dropout), the same mask."""
+    return masked_log_probs(_eval_logits(prepared, batch, tokens), tokens, allowed)[0]
 
 
 def test_rl_log_probs_are_those_of_the_sampling_policy(tmp_path, monkeypatch) -> None:
@@ -318,14 +323,7 @@ def test_tempered_samples_are_scored_under_the_tempered_policy(tmp_path, monkeyp
     objective.loss(prepared.model, dict(batch), batch["example_index"], 0)
     (log_probs, _, mask), _ = spy.calls["policy_gradient_loss"][0]
     (_, tokens, allowed), _ = spy.calls["masked_log_probs"][0]
-    model = prepared.model
-    start = torch.full((tokens.shape[0], 1), prepared.pad_id, dtype=torch.long)
-    model.eval()
-    with torch.no_grad():
-        logits = model(
-            input_ids=batch["input_ids"], attention_mask=batch["attention_mask"],
-            decoder_input_ids=torch.cat([start, tokens[:, :-1]], dim=1),
-        ).logits  # fmt: skip
+    logits = _eval_logits(prepared, batch, tokens)
     tempered = masked_log_probs(logits / 2.0, tokens, allowed)[0]
     untempered = masked_log_probs(logits, tokens, allowed)[0]
     assert torch.allclose(log_probs.detach()[mask], tempered[mask], atol=1e-5)

@@ -239,6 +239,26 @@ def test_reward_model_round_trips_and_bad_options_are_clear(tmp_path: Path) -> N
         parse_config(bc_class, ["--output-dir", str(tmp_path), "--bc-steps", "0"], algo="bc_cr")
 
 
+def _eval_logits(prepared, model, input_ids, attention, tokens):
+    """(logits [B, T, V], allowed [B, T, V]) of ``tokens`` teacher-forced in eval mode (the
+    sampler's mode) under the task mask: what the by-hand checks score against."""
+    from seqil.mdp.actions import state_masks
+
+    was_training = model.training
+    model.eval()
+    start = torch.full_like(tokens[:, :1], prepared.pad_id)
+    with torch.no_grad():
+        logits = model(
+            input_ids=input_ids, attention_mask=attention,
+            decoder_input_ids=torch.cat([start, tokens[:, :-1]], 1),
+        ).logits  # fmt: skip
+    model.train(was_training)
+    allowed = state_masks(
+        prepared.action_mask(), input_ids, tokens, tokens.shape[1], logits.shape[-1]
+    )
+    return logits, allowed
+
+
 class CapturingReward(FixedReward):
     """FixedReward that also keeps the policy batch it was updated on."""
 
@@ -258,7 +278,6 @@ def test_samples_are_scored_under_the_tempered_distribution_that_drew_them(
     REINFORCE term, AIRL's π in D) used to be read from softmax(z): off-policy, unweighted."""
     from seqil.algorithms.data import Collator
     from seqil.algorithms.rl import masked_log_probs
-    from seqil.mdp.actions import state_masks
 
     extra = ("--samples-per-source", "2", "--sample-temperature", "2")
     config, prepared = _prepared("summarize", tmp_path, extra=extra)
@@ -269,15 +288,7 @@ def test_samples_are_scored_under_the_tempered_distribution_that_drew_them(
     objective.loss(model, batch, None, 0)
     policy = reward.policy[0]
     tokens, live = policy.actions, policy.mask
-    model.eval()
-    start = torch.full_like(tokens[:, :1], prepared.pad_id)
-    logits = model(
-        input_ids=policy.input_ids, attention_mask=policy.attention_mask,
-        decoder_input_ids=torch.cat([start, tokens[:, :-1]], 1),
-    ).logits  # fmt: skip
-    allowed = state_masks(
-        prepared.action_mask(), policy.input_ids, tokens, tokens.shape[1], logits.shape[-1]
-    )
+    logits, allowed = _eval_logits(prepared, model, policy.input_ids, policy.attention_mask, tokens)
     tempered, _ = masked_log_probs(logits / 2.0, tokens, allowed)
     untempered, _ = masked_log_probs(logits, tokens, allowed)
     assert torch.allclose(policy.log_probs[live], tempered[live], atol=1e-5)
@@ -289,7 +300,6 @@ def test_gails_entropy_term_is_minus_lambda_times_the_mean_entropy(tmp_path: Pat
     without it minus λ × the mean over sampled states of H(π(·|s_t)), computed by hand."""
     from seqil.algorithms.data import Collator
     from seqil.algorithms.rl import masked_log_probs
-    from seqil.mdp.actions import state_masks
 
     losses, entropies = {}, {}
     for coef in (0.0, 0.5):
@@ -303,15 +313,8 @@ def test_gails_entropy_term_is_minus_lambda_times_the_mean_entropy(tmp_path: Pat
         losses[coef], _ = objective.loss(model, batch, None, 0)
         policy = reward.policy[0]
         tokens, live = policy.actions, policy.mask
-        model.eval()
-        start = torch.full_like(tokens[:, :1], prepared.pad_id)
-        with torch.no_grad():
-            logits = model(
-                input_ids=policy.input_ids, attention_mask=policy.attention_mask,
-                decoder_input_ids=torch.cat([start, tokens[:, :-1]], 1),
-            ).logits  # fmt: skip
-        allowed = state_masks(
-            prepared.action_mask(), policy.input_ids, tokens, tokens.shape[1], logits.shape[-1]
+        logits, allowed = _eval_logits(
+            prepared, model, policy.input_ids, policy.attention_mask, tokens
         )
         _, log_probs = masked_log_probs(logits, tokens, allowed)
         p = log_probs.exp()
@@ -392,7 +395,6 @@ def test_the_experts_log_pi_is_read_in_the_samplers_mode(tmp_path: Path) -> None
     mode), the same policy the samples' log π come from."""
     from seqil.algorithms.data import Collator
     from seqil.algorithms.rl import masked_log_probs
-    from seqil.mdp.actions import state_masks
 
     extra = ("--samples-per-source", "2", "--dropout-rate", "0.5")
     config, prepared = _prepared("descramble", tmp_path, extra=extra)
@@ -404,15 +406,8 @@ def test_the_experts_log_pi_is_read_in_the_samplers_mode(tmp_path: Path) -> None
     assert model.training  # restored
     expert = reward.seen[0]
     actions = expert.actions
-    model.eval()
-    start = torch.full_like(actions[:, :1], prepared.pad_id)
-    with torch.no_grad():
-        logits = model(
-            input_ids=expert.input_ids, attention_mask=expert.attention_mask,
-            decoder_input_ids=torch.cat([start, actions[:, :-1]], 1),
-        ).logits  # fmt: skip
-    allowed = state_masks(
-        prepared.action_mask(), expert.input_ids, actions, actions.shape[1], logits.shape[-1]
+    logits, allowed = _eval_logits(
+        prepared, model, expert.input_ids, expert.attention_mask, actions
     )
     by_hand, _ = masked_log_probs(logits, actions, allowed)
     assert torch.allclose(expert.log_probs[expert.mask], by_hand[expert.mask], atol=1e-5)
