@@ -90,7 +90,7 @@ class SeqilTrainerMixin:
         return (
             loss,
             masked_greedy(model, task, self.compute_metrics.seqil_tokenizer, inputs),
-            (inputs.get("labels")),
+            inputs.get("labels"),
         )
 
     def log(self, logs: dict[str, float], *args: Any, **kwargs: Any) -> None:
@@ -121,8 +121,4 @@ def masked_greedy(model: torch.nn.Module, task: Any, tokenizer: Any, inputs: dic
             pad_id=pad, action_mask=TaskActions(task, tokenizer, model.config.vocab_size),
         )  # fmt: skip
     model.train(was_training)
-    rows = [[*row, eos] for row in rollin.outputs()]
-    out = torch.full((len(rows), max(map(len, rows))), pad, dtype=torch.long)
-    for i, row in enumerate(rows):
-        out[i, : len(row)] = torch.tensor(row, dtype=torch.long)
-    return out.to(input_ids.device)
+    return rollin.tokens  # EOS included where a row ended, pad after it
