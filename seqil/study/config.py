@@ -42,7 +42,9 @@ _TOP_FIELDS = {
     "improvement_reps",
     "bootstrap_seed", "anchor_seeds", "learnt_margin",
 }  # fmt: skip
-_TASK_FIELDS = {"task", "data", "task_options", "metric", "config_dir", "options"}
+_TASK_FIELDS = {
+    "task", "data", "task_options", "metric", "config_dir", "options", "learner_options",
+}  # fmt: skip
 _LEARNER_FIELDS = {"name", "algo", "config", "options", "init"}
 _SPLITS = ("train", "validation", "test")
 
@@ -59,6 +61,8 @@ class TaskSpec:
         metric: the headline test metric, a key of the evaluation's greedy metrics.
         config_dir: where the learners' YAML recipes are (``<config_dir>/<algo>.yaml``).
         options: training options for this task's cells (over the study's ``options``).
+        learner_options: {learner row: options} for this task alone, over everything else
+            (e.g. the BC init row's longer step budget on one task).
     """
 
     name: str
@@ -68,6 +72,17 @@ class TaskSpec:
     metric: str = ""
     config_dir: str = ""
     options: Mapping[str, Any] = field(default_factory=dict)
+    learner_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    def cell_options(self, study: Mapping[str, Any], learner: LearnerSpec) -> dict[str, Any]:
+        """A cell's training options: the study's, then the task's, the learner's and the
+        task's options for that learner, each over the ones before."""
+        return {
+            **study,
+            **self.options,
+            **learner.options,
+            **self.learner_options.get(learner.name, {}),
+        }
 
 
 @dataclass(frozen=True)
@@ -231,6 +246,9 @@ def parse_study(raw: Any, *, source: str = "study", **overrides: Any) -> StudyCo
                     fail,
                 ),
                 options=_options(spec.get("options") or {}, f"{where}.options", fail),
+                learner_options=_learner_options(
+                    spec.get("learner_options") or {}, f"{where}.learner_options", fail
+                ),
             )
         )
 
@@ -275,6 +293,11 @@ def parse_study(raw: Any, *, source: str = "study", **overrides: Any) -> StudyCo
         if learner.init is not None and "model" in {**options, **learner.options}:
             raise fail(f"learners[{i}].init", "starts from another row: no 'model' option too")
     _check_acyclic(learners, fail)
+    for task in tasks:
+        for row in task.learner_options:
+            if canonical_name(row) not in names:
+                raise fail(f"tasks.{task.name}.learner_options.{row}",
+                           f"{row!r} is not a learner of this study")  # fmt: skip
 
     seeds_raw = raw["seeds"]
     if isinstance(seeds_raw, int) and not isinstance(seeds_raw, bool):
@@ -360,6 +383,17 @@ def _options(value: Any, where: str, fail: Any) -> dict[str, Any]:
         if item is None or not isinstance(item, (str, int, float, bool, list, dict)):
             raise fail(f"{where}.{key}", f"expected a scalar, a list or a mapping, got {item!r}")
         out[name] = item
+    return out
+
+
+def _learner_options(value: Any, where: str, fail: Any) -> dict[str, dict[str, Any]]:
+    """A task's per-learner options: {learner row: training options}."""
+    if not isinstance(value, dict):
+        raise fail(where, "expected a mapping of learner rows to their options on this task")
+    out = {}
+    for row, options in value.items():
+        name = canonical_name(_name(row, f"{where}.{row}", fail))
+        out[name] = _options(options or {}, f"{where}.{row}", fail)
     return out
 
 

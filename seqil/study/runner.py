@@ -151,7 +151,7 @@ def plan(config: StudyConfig, *, check: bool = True) -> list[Cell]:
     for fraction in config.train_fractions:
         for task in config.tasks:
             for learner in config.learners:
-                options = {**config.options, **task.options, **learner.options}
+                options = task.cell_options(config.options, learner)
                 if fraction < 1:
                     if task.name not in sizes:
                         sizes[task.name] = train_size(task)
@@ -239,7 +239,7 @@ def _check_runnable(config: StudyConfig) -> None:
                 problems.append(f"{where}: no recipe {recipe}{looked}")
             # Each cell's options, checked as seqil train would check them: a misspelt
             # field or a wrong type fails here, not in every cell at run time.
-            options = {**config.options, **task.options, **learner.options}
+            options = task.cell_options(config.options, learner)
             try:
                 check_values(parser, config_class, options, where)
             except SeqilError as error:

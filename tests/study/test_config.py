@@ -84,6 +84,15 @@ def test_counts_lists_and_overrides() -> None:
         ({"test_split": "dev"}, "test_split: expected one of train, validation, test"),
         ({"max_test_examples": 0}, "max_test_examples: expected an integer >= 1"),
         ({"learnt_margin": "big"}, "learnt_margin: expected a number"),
+        (
+            {"tasks": {"ner": {"learner_options": {"knn": {"max_steps": 3}}}}},
+            "tasks.ner.learner_options.knn: 'knn' is not a learner of this study",
+        ),
+        (
+            {"tasks": {"ner": {"learner_options": {"bc": {"seed": 3}}}}},
+            "tasks.ner.learner_options.bc.seed: set by the study",
+        ),
+        ({"tasks": {"ner": {"learner_options": [1]}}}, "tasks.ner.learner_options: expected"),
     ],
 )
 def test_bad_fields_are_named(changes: dict, where: str) -> None:
@@ -106,17 +115,25 @@ def test_bad_files(tmp_path: Path) -> None:
 
 def test_the_shipped_talk_grid() -> None:
     config = load_study(ROOT / "studies" / "talk.yaml")
-    assert [learner.name for learner in config.learners] == TALK_LEARNERS
+    names = [learner.name for learner in config.learners]
+    assert names == ["bc", "bc_continued", *TALK_LEARNERS[1:]]
     assert [t.task for t in config.tasks] == ["ner", "descramble", "summarize"]
     assert [t.metric for t in config.tasks] == ["span_f1", "token_kendall_tau", "rougeL"]
     assert config.seeds == (0, 1, 2, 3, 4)
-    # Equal steps within each task: the budget is the task's, no learner overrides it.
-    assert all("max_steps" in t.options for t in config.tasks)
-    assert not any("max_steps" in learner.options for learner in config.learners)
-    # The talk's setting: every learner but BC starts from the same seed's BC cell.
+    # The talk's setting: every learner but BC starts from the same seed's BC cell ...
     assert {lr.name: lr.init for lr in config.learners if lr.name != "bc"} == {
-        name: "bc" for name in TALK_LEARNERS if name != "bc"
+        name: "bc" for name in names if name != "bc"
     }
+    # ... which trains the task's S steps; every other row takes the same P more steps
+    # (bc_continued is BC itself for those P steps: the equal-steps control).
+    assert config.learner("bc_continued").algo == "bc"
+    assert not any("max_steps" in learner.options for learner in config.learners)
+    for task in config.tasks:
+        own = task.options["max_steps"]
+        assert task.learner_options == {
+            "bc": {"max_steps": task.learner_options["bc"]["max_steps"]}
+        }
+        assert task.learner_options["bc"]["max_steps"] > own > 0
     reduced = load_study(ROOT / "studies" / "ner-reduced.yaml")
     assert all(lr.init == "bc" for lr in reduced.learners if lr.name != "bc")
     for task in config.tasks:

@@ -64,6 +64,28 @@ def test_plan_order_folders_and_commands(tmp_path: Path) -> None:
     assert cells[0].command().startswith("seqil train --task descramble --algo bc --config ")
 
 
+def test_a_tasks_learner_options_win_for_that_task_alone(tmp_path: Path) -> None:
+    """``tasks.<t>.learner_options.<row>`` (e.g. the BC init's longer budget) sits over the
+    study's, the task's and the learner's options, on that task only."""
+    config = study(
+        tmp_path,
+        tasks={"descramble": {"options": {"max_steps": 7},
+                              "learner_options": {"bc": {"max_steps": 40},
+                                                  "knn": {"learning_rate": 0.5}}},
+               "ner": {"options": {"max_steps": 9}}},
+    )  # fmt: skip
+    steps = {c.name: c.options.get("max_steps") for c in plan(config, check=False)}
+    assert steps == {
+        "descramble/bc/seed-0": 40, "descramble/bc/seed-1": 40,
+        "descramble/knn/seed-0": 3, "descramble/knn/seed-1": 3,  # the learner's own option
+        "ner/bc/seed-0": 9, "ner/bc/seed-1": 9, "ner/knn/seed-0": 3, "ner/knn/seed-1": 3,
+    }  # fmt: skip
+    knn = next(c for c in plan(config, check=False) if c.name == "descramble/knn/seed-0")
+    assert knn.options["learning_rate"] == 0.5
+    # A finished cell run under other per-learner options is stale, not silently reused.
+    assert knn.settings()["options"]["learning_rate"] == 0.5
+
+
 def test_shares_set_max_train_examples(tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setattr(runner, "train_size", lambda task: 1000)
     config = study(tmp_path, train_fraction=[0.1, 1.0], learners=["bc"], seeds=[0],
