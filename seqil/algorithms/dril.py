@@ -593,12 +593,14 @@ def expert_variances(
         dists, allowed = member_distributions(
             members, *source, taken, actions, start_id, prepared.pad_id
         )
-        variance = ensemble_variance(dists)  # [B, T, V]
-        pairs = variance.gather(-1, taken.unsqueeze(-1)).squeeze(-1)
+        # The variance at the allowed (state, action) entries only: over the whole
+        # vocabulary it was most of a NER cell's time (8 tags allowed of ~8k ids).
+        index = taken.unsqueeze(0).unsqueeze(-1).expand(dists.shape[0], -1, -1, 1)
+        pairs = ensemble_variance(dists.gather(-1, index).squeeze(-1))  # [B, T]
         out.append(pairs[mask].double().cpu())
         where = allowed & mask.unsqueeze(-1)
         ids.append(where.nonzero()[:, 2].cpu())
-        values.append(variance[where].double().cpu())
+        values.append(ensemble_variance(dists[:, where]).double().cpu())
     expert = torch.cat(out) if out else torch.zeros(0, dtype=torch.float64)
     if not per_action:
         return expert, None
