@@ -137,6 +137,12 @@ def _build_parser() -> argparse.ArgumentParser:
         "--report-only", action="store_true", help="rebuild the report from finished cells"
     )
     study.add_argument("--no-progress", action="store_true", help="no progress bar")
+    study.add_argument(
+        "--export",
+        metavar="DIR",
+        help="after the report, copy it and every finished cell's records (score, metrics, "
+        "config; no weights) into DIR, itself an output folder --report-only reads",
+    )
     study.set_defaults(func=_cmd_study)
 
     data = sub.add_parser(
@@ -338,9 +344,15 @@ def _cmd_study(args: argparse.Namespace) -> int:
         raise SeqilError(f"--jobs must be >= 1, got {args.jobs}")
     if args.dry_run and args.report_only:
         raise SeqilError("give --dry-run or --report-only, not both")
+    if args.dry_run and args.export:
+        raise SeqilError("--export needs a report: not with --dry-run")
     config = load_study(args.config, jobs=args.jobs, output_dir=args.output_dir)
     return run_study(
-        config, dry_run=args.dry_run, report_only=args.report_only, progress=not args.no_progress
+        config,
+        dry_run=args.dry_run,
+        report_only=args.report_only,
+        progress=not args.no_progress,
+        export=args.export,
     )
 
 

@@ -7,6 +7,8 @@
   each, resumable (a cell with ``score.json`` is skipped), ``jobs`` processes at a time;
 - :mod:`seqil.study.baselines`: the normalisation anchors (random allowed-action policy = 0,
   oracle = 1) and each task's trivial policy, measured once and cached;
+- :mod:`seqil.study.export`: the report and the cells' records without weights (what a
+  repository commits; itself an output folder a report or a resumed run reads);
 - :mod:`seqil.study.report`: per-task and aggregate statistics with stratified-bootstrap
   intervals, performance profiles and probabilities of improvement (rliable), as
   ``report.md``, ``report.json`` and PNG figures.
@@ -28,10 +30,13 @@ def run_study(
     dry_run: bool = False,
     report_only: bool = False,
     progress: bool = True,
+    export: str | None = None,
     log: Callable[[str], None] = print,
 ) -> int:
     """Run the study's unfinished cells, then write its report; the exit status (0: every
-    cell finished, 1: some failed or did not run — the report covers the finished ones)."""
+    cell finished, 1: some failed or did not run — the report covers the finished ones).
+    ``export``: also copy the report and every finished cell's records, without weights,
+    into that folder (:mod:`seqil.study.export`)."""
     from seqil.errors import SeqilError
     from seqil.study.runner import plan, run_cells
 
@@ -58,6 +63,12 @@ def run_study(
         f"report: {config.output_dir}/report.md (and report.json, *.png); "
         f"{counts['finished']} of {counts['total']} cells finished, {counts['failed']} failed"
     )
+    if export:
+        from seqil.study.export import export_records
+
+        manifest = export_records(config, cells, export)
+        log(f"records of {counts['finished']} cells and the report: {manifest.parent} "
+            f"(manifest {manifest.name}; no weights)")  # fmt: skip
     return 0 if counts["finished"] == counts["total"] else 1
 
 

@@ -396,12 +396,18 @@ def _tail(path: Path, lines: int = 15) -> str:
 
 def tokenizer_digest(run_dir: str | os.PathLike[str]) -> str | None:
     """SHA-256 of a run's saved tokenizer: cells of one task must share a vocabulary for
-    the task's normalisation anchors (measured with one run's tokenizer) to apply to all."""
+    the task's normalisation anchors (measured with one run's tokenizer) to apply to all.
+    A cell exported without its tokenizer (``seqil study --export``) has the digest its
+    ``score.json`` recorded."""
     for candidate in (Path(run_dir) / "tokenizer" / "tokenizer.json",
                       Path(run_dir) / "tokenizer.json"):  # fmt: skip
         if candidate.is_file():
             return hashlib.sha256(candidate.read_bytes()).hexdigest()
-    return None
+    try:
+        recorded = json.loads((Path(run_dir) / SCORE_FILE).read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return None
+    return recorded.get("tokenizer_digest") if isinstance(recorded, dict) else None
 
 
 # ---------------------------------------------------------------------- one cell's process

@@ -42,11 +42,31 @@ def test_tiny_study_runs_reports_and_resumes(tmp_path: Path) -> None:
     assert (cells[0] / "test" / "report.json").is_file()  # the cell's evaluation report
     assert "Has behaviour cloning learnt each task?" in (out / "report.md").read_text()
 
-    # A second invocation runs nothing.
+    # A second invocation runs nothing; --export copies the records without weights.
     stamps = {c: (c / "score.json").stat().st_mtime_ns for c in cells}
-    second = seqil(*args)
+    records = tmp_path / "records"
+    second = seqil(*args, "--export", str(records))
     assert second.returncode == 0, second.stdout + second.stderr
     assert "4 finished, 0 to run" in second.stdout
+    manifest = json.loads((records / "records.json").read_text(encoding="utf-8"))
+    assert manifest["format"] == "seqil.study_records" and manifest["version"] == 1
+    assert manifest["cells"] == [str(c.relative_to(out)) for c in cells]
+    exported = {p.relative_to(records).as_posix() for p in records.rglob("*") if p.is_file()}
+    assert "descramble/bc/seed-0/score.json" in exported and "study.yaml" in exported
+    assert "descramble/dagger/seed-1/config.seqil.json" in exported
+    assert not [p for p in exported if p.endswith((".safetensors", ".jsonl", "tokenizer.json"))]
+    # The export is itself an output folder: its report rebuilds from the records alone
+    # (cached anchors, the tokenizer digests score.json recorded) and nothing would rerun.
+    (records / "report.json").unlink()
+    rebuilt = seqil("study", "--config", "studies/tiny.yaml", "--output-dir", str(records),
+                    "--report-only", "--no-progress")  # fmt: skip
+    assert rebuilt.returncode == 0, rebuilt.stdout + rebuilt.stderr
+    assert "measuring" not in rebuilt.stdout  # the anchors were not measured again
+    again = json.loads((records / "report.json").read_text(encoding="utf-8"))
+    assert again["conditions"] == report["conditions"]
+    listed = seqil("study", "--config", "studies/tiny.yaml", "--output-dir", str(records),
+                   "--dry-run")  # fmt: skip
+    assert "(4 done)" in listed.stdout, listed.stdout
     assert {c: (c / "score.json").stat().st_mtime_ns for c in cells} == stamps
 
     # A cell killed while evaluating (run finished, no score.json) is evaluated again, not
@@ -66,6 +86,11 @@ def test_tiny_study_runs_reports_and_resumes(tmp_path: Path) -> None:
     assert "3 finished, 1 to run" in third.stdout
     assert (cells[0] / "model.safetensors").stat().st_mtime_ns == trained
     assert all((c / "score.json").is_file() for c in cells)
+
+
+def test_export_needs_a_report(tmp_path: Path) -> None:
+    result = seqil("study", "--config", "studies/tiny.yaml", "--dry-run", "--export", "x")
+    assert result.returncode == 2 and "--export needs a report" in result.stderr
 
 
 def test_bad_config_exits_2(tmp_path: Path) -> None:
