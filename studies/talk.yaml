@@ -16,16 +16,19 @@
 #   none: a vote on BC's frozen features); S and P per task below. Nothing else is equal-step,
 #   so the grid adds `bc_continued`: BC itself for the same P more steps from the same init,
 #   the equal-steps control of every "X beats BC" reading (bc_cr is the other control).
-#   - ner (WikiANN-en): the first 8,000 training sentences, batch 16, S = 300, P = 150
+#   - ner (WikiANN-en): the first 8,000 training sentences, batch 16, S = 300, P = 100
 #     (README setting: all 20k, 1,250 steps);
 #   - descramble (polarity + OpenNMT, first 8 tokens): all 17.6k sentences, batch 32,
-#     S = 1,500, P = 200 (README setting: 3,857 steps);
-#   - summarize (SciTLDR-A, trigram blocking): batch 16, S = 600, P = 60 (README: 1,500).
-# - Reward learners draw k = 2 samples per source (recipes: 4).
+#     S = 1,500, P = 100 (README setting: 3,857 steps);
+#   - summarize (SciTLDR-A, trigram blocking): batch 16, S = 600, P = 40 (README: 1,500).
+# - Reward learners draw k = 2 samples per source (recipes: 4); RED pre-fits its predictor
+#   for at most 5 epochs (default 30, stopped early on a held-out plateau either way).
 # - DRIL's ensemble: 3 members (recipes: 5), each the BC init fine-tuned for a quarter epoch
 #   on its bootstrap resample (recipes: 10 epochs; the copy init is DRIL's rule under --model).
-# - The end-of-run dev decode reads 300 examples (100 on summarisation); the test split's
+# - The end-of-run dev decode reads 100 examples (50 on summarisation); the test split's
 #   first 1,000 examples are scored (all 618 of SciTLDR-A).
+# - One learning rate per task for every row (BC's), the recipes' own rates (5e-4 for the
+#   RL learners) are not used: the grid fixes the rate as it fixes the steps.
 name: talk
 output_dir: runs/study-talk
 seeds: 5                      # 0..4
@@ -39,12 +42,12 @@ profile_reps: 2000
 anchor_seeds: 3
 learnt_margin: 0.05
 options:                      # every cell's `seqil train` options
-  max_eval_examples: 300      # the end-of-run dev decode
+  max_eval_examples: 100      # the end-of-run dev decode (not used by the report)
 tasks:
   ner:
     data: ../shared/data/wikiann_en
     metric: span_f1
-    options: {max_steps: 150, learning_rate: 0.003, max_train_examples: 8000,
+    options: {max_steps: 100, learning_rate: 0.003, max_train_examples: 8000,
               per_device_train_batch_size: 16}
     learner_options:
       bc: {max_steps: 300}
@@ -52,15 +55,15 @@ tasks:
     data: ../shared/data/sentence_polarity,../shared/data/opennmt_en
     metric: token_kendall_tau
     task_options: {dev_size: 1000, test_size: 2000, max_source_length: 9, max_target_length: 9}
-    options: {max_steps: 200, learning_rate: 0.003, per_device_train_batch_size: 32}
+    options: {max_steps: 100, learning_rate: 0.003, per_device_train_batch_size: 32}
     learner_options:
       bc: {max_steps: 1500}
   summarize:
     data: ../shared/data/scitldr_a
     metric: rougeL
     task_options: {no_repeat_ngram_size: 3}
-    options: {max_steps: 60, learning_rate: 0.002, per_device_train_batch_size: 16,
-              max_eval_examples: 100}
+    options: {max_steps: 40, learning_rate: 0.002, per_device_train_batch_size: 16,
+              max_eval_examples: 50}
     learner_options:
       bc: {max_steps: 600}
 learners:
@@ -79,7 +82,7 @@ learners:
   - {name: bc_gail, init: bc, options: {samples_per_source: 2}}
   - {name: airl, init: bc, options: {samples_per_source: 2}}
   - {name: bc_airl, init: bc, options: {samples_per_source: 2}}
-  - {name: red, init: bc, options: {samples_per_source: 2}}
-  - {name: bc_red, init: bc, options: {samples_per_source: 2}}
+  - {name: red, init: bc, options: {samples_per_source: 2, red_prefit_epochs: 5}}
+  - {name: bc_red, init: bc, options: {samples_per_source: 2, red_prefit_epochs: 5}}
   - {name: dril, init: bc, options: {samples_per_source: 2, ensemble_size: 3,
                                    ensemble_epochs: 0.25}}

@@ -53,6 +53,8 @@ class Cell:
     options: dict[str, Any] = field(default_factory=dict)
     init_dir: Path | None = None
     name: str = ""
+    test_split: str = "test"
+    max_test_examples: int | None = None
 
     # ------------------------------------------------------------------ state on disk
     @property
@@ -100,6 +102,8 @@ class Cell:
             "task_options": dict(self.task.task_options),
             "options": dict(self.options),
             "init": self.learner.init,
+            # The scored examples too: a cell scored on another test slice is not comparable.
+            "test": {"split": self.test_split, "max_examples": self.max_test_examples},
         }
 
     def train_argv(self) -> list[str]:
@@ -178,6 +182,8 @@ def plan(config: StudyConfig, *, check: bool = True) -> list[Cell]:
                             options=options,
                             init_dir=init_dir,
                             name=str((directory / f"seed-{seed}").relative_to(out)),
+                            test_split=config.test_split,
+                            max_test_examples=config.max_test_examples,
                         )
                     )
     return cells

@@ -214,3 +214,9 @@ def test_stale_cells_are_flagged(tmp_path: Path) -> None:
     (cell.directory / SCORE_FILE).write_text(json.dumps({"settings": settings}), encoding="utf-8")
     assert cell.status() == "stale"
     assert plan(study(tmp_path), check=False)[1].status() == "pending"
+    # Scored on another slice of the test split: stale too.
+    (cell.directory / SCORE_FILE).write_text(json.dumps({"settings": cell.settings()}))
+    assert cell.status() == "done"
+    fewer = plan(study(tmp_path, max_test_examples=50), check=False)[0]
+    assert fewer.settings()["test"] == {"split": "test", "max_examples": 50}
+    assert fewer.status() == "stale"
