@@ -36,6 +36,8 @@ ALGORITHMS: dict[str, tuple[str, str]] = {
     "bc_gail": ("seqil.algorithms.gail", "BCGAILConfig"),
     "airl": ("seqil.algorithms.airl", "AIRLConfig"),
     "bc_airl": ("seqil.algorithms.airl", "BCAIRLConfig"),
+    "maxent_irl": ("seqil.algorithms.maxent_irl", "MaxEntIRLConfig"),
+    "bc_maxent_irl": ("seqil.algorithms.maxent_irl", "BCMaxEntIRLConfig"),
 }
 
 

@@ -34,6 +34,9 @@ ALGORITHM_LINES = {
     "bc_gail": "GAIL with one behaviour-cloning step after every RL step",
     "airl": "AIRL (Fu, Luo and Levine 2018): f = g(s, a) + γ h(s') − h(s), reward f − log π",
     "bc_airl": "AIRL with one behaviour-cloning step after every RL step",
+    "maxent_irl": "MaxEnt IRL (Ziebart et al. 2008): p(ζ) ∝ exp R(ζ), the demonstrations' "
+    "likelihood ascended (exact on a tag lattice, else importance-sampled), policy on r − log π",
+    "bc_maxent_irl": "MaxEnt IRL with one behaviour-cloning step after every RL step",
     "red": "random expert distillation (Wang et al. 2019): reward exp(−σ‖f̂(s, a) − f(s, a)‖²) "
     "from a predictor of a fixed random network trained on expert pairs",
     "bc_red": "random expert distillation with one behaviour-cloning step after every RL step",

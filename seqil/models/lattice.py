@@ -27,6 +27,8 @@ mask at each position) and ``pair_allowed`` [K, K] bool (allowed transitions, e.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 from seqil.errors import SeqilError
@@ -35,6 +37,42 @@ from seqil.errors import SeqilError
 #: reach has a defined gradient (0) where −inf would give 0 · nan; any sum with it is far
 #: below a real score (rows with no allowed sequence are reported as −inf).
 MASKED = -1e9
+
+
+@dataclass(frozen=True)
+class TagLattice:
+    """A task's outputs as a tag lattice (``Task.lattice``): one of K tags per source word.
+
+    Attributes:
+        tag_ids: the K tags' token ids (the lattice's tag k is token ``tag_ids[k]``).
+        start_allowed: [K] bool, the tags allowed first (None: all).
+        pair_allowed: [K, K] bool, tag j allowed after tag i (None: all).
+    """
+
+    tag_ids: tuple[int, ...]
+    start_allowed: torch.Tensor | None = None
+    pair_allowed: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        k = len(self.tag_ids)
+        if k < 1 or len(set(self.tag_ids)) != k:
+            raise SeqilError(f"a lattice needs K >= 1 distinct tag ids, got {self.tag_ids}")
+        if self.start_allowed is not None and tuple(self.start_allowed.shape) != (k,):
+            raise SeqilError(f"start_allowed must be [{k}], got {tuple(self.start_allowed.shape)}")
+        if self.pair_allowed is not None and tuple(self.pair_allowed.shape) != (k, k):
+            raise SeqilError(
+                f"pair_allowed must be [{k}, {k}], got {tuple(self.pair_allowed.shape)}"
+            )
+
+    @property
+    def size(self) -> int:
+        return len(self.tag_ids)
+
+    def index(self, vocab: int) -> torch.Tensor:
+        """[vocab] long: each token id's tag index, −1 for a token that is not a tag."""
+        out = torch.full((vocab,), -1, dtype=torch.long)
+        out[torch.tensor(self.tag_ids)] = torch.arange(self.size)
+        return out
 
 
 def _potentials(

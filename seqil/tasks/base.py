@@ -32,6 +32,8 @@ if TYPE_CHECKING:
     import torch
     from transformers import PreTrainedTokenizerBase, PreTrainedTokenizerFast
 
+    from seqil.models.lattice import TagLattice
+
 
 PARQUET_REVISION = "refs/convert/parquet"
 """The hub branch with the automatic Parquet export of a data set (used for script data sets)."""
@@ -350,6 +352,13 @@ class Task(abc.ABC):
         allowed[:, eos] = may_end | must_end
         allowed[:, pad] = False
         return allowed
+
+    def lattice(self, tokenizer: PreTrainedTokenizerBase | None = None) -> TagLattice | None:
+        """The task's outputs as a tag lattice — one of K tags per source word, then EOS —
+        with its allowed starts and transitions, or ``None`` when its outputs are not (the
+        default). Where it exists, a reward Markov in the previous tag has an exact MaxEnt
+        distribution (``seqil.models.lattice``; ``maxent_irl``'s exact estimator)."""
+        return None
 
     def action_candidates(
         self, input_ids: torch.Tensor, tokenizer: PreTrainedTokenizerBase | None = None

@@ -35,6 +35,8 @@ if TYPE_CHECKING:
     import datasets
     import torch
 
+    from seqil.models.lattice import TagLattice
+
 TAG_SCHEMES = ("iob2", "iob1", "bioes", "auto")
 NER_ORACLES = ("hamming", "span")
 _PREFIXES = {"iob1": ("B", "I"), "iob2": ("B", "I"), "bioes": ("B", "I", "E", "S")}
@@ -464,6 +466,26 @@ class NERTask(Task):
                 )
             ids.append(int(encoded))
         return ids
+
+    def lattice(self, tokenizer: Any = None) -> TagLattice:
+        """One tag per source word: the tags of :attr:`label_names`; with
+        ``iob2_constraints`` no ``I-X`` first and ``I-X`` only after ``B-X`` / ``I-X`` (the
+        action mask's rule), else every start and transition."""
+        import torch
+
+        from seqil.models.lattice import TagLattice
+
+        ids = tuple(self.tag_ids(tokenizer))
+        if not self.options.iob2_constraints:
+            return TagLattice(ids)
+        parsed = [parse_tag(label, ("B", "I")) for label in self._labels]
+        inside = torch.tensor([p is not None and p[0] == "I" for p in parsed])
+        kinds = [None if p is None or p[0] == "O" else p[1] for p in parsed]
+        pairs = torch.ones(len(ids), len(ids), dtype=torch.bool)
+        for j, kind in enumerate(kinds):
+            if inside[j]:
+                pairs[:, j] = torch.tensor([kinds[i] == kind for i in range(len(ids))])
+        return TagLattice(ids, start_allowed=~inside, pair_allowed=pairs)
 
     def _tags_key(self, what: str) -> str:
         """A ``_cached_row`` key that changes when the label set does."""
