@@ -1,6 +1,6 @@
 """Maximum-entropy IRL (maxent_irl) and its BC-regularised form (bc_maxent_irl) on the
 token-level MDP (Ziebart et al. 2008, "Maximum Entropy Inverse Reinforcement Learning";
-the lecture seed's eqs. 1–8; docs/design.md §4.12).
+the lecture seed's eqs. 1–8; docs/design.md §4.13).
 
 The dynamics are deterministic (append a token), so the MaxEnt distribution over the
 task's allowed outputs ζ of a source is p_θ(ζ) = exp(R_θ(ζ)) / Z_θ, R_θ(ζ) = Σ_t r_θ(s_t, a_t),
@@ -26,7 +26,7 @@ two ways (``maxent_estimator``):
 The policy is the shared token-level RL update (``token_rl``: k samples per source, the
 leave-one-out baseline) on the entropy-regularised reward r_θ(s, a) − α log π(a | s)
 (``entropy_weight`` α): with α = 1 the optimal policy of that objective is p_θ itself (the
-soft-optimal policy of r_θ, design §4.12). bc_maxent_irl interleaves one BC step after
+soft-optimal policy of r_θ, design §4.13). bc_maxent_irl interleaves one BC step after
 every RL step (``bc_steps`` = 1).
 
 With the exact estimator the run also reports the **lattice policy**: the CRF p_θ's mode

@@ -1,4 +1,4 @@
-"""The MaxEnt trajectory distribution on a tag lattice, exactly (docs/design.md §4.12).
+"""The MaxEnt trajectory distribution on a tag lattice, exactly (docs/design.md §4.13).
 
 On a task whose output is one tag per source position (NER), a reward that depends on the
 prefix only through the previous tag,
