@@ -268,3 +268,22 @@ def test_sampled_bc_maxent_irl_trains_on_descrambling(tmp_path: Path) -> None:
     saved = load_file(str(out / REWARD_MODEL_FILE))
     assert {"r.weight", "adam.0.step"} <= set(saved)
     assert float(saved["adam.0.step"]) == 2.0  # steps 0 and 2 are RL, 1 and 3 BC
+
+
+def test_the_lattice_reward_round_trips_through_its_state_dict() -> None:
+    """What --resume restores (reward_model.safetensors): potentials and Adam's moments."""
+    model = reward_model(seed=1)
+    sources, actions = [[5, 6], [7, 8, 9]], [[3, 4, EOS], [5, 5, 3, EOS]]
+    expert = batch(sources, actions)
+    model.update(expert, expert)
+    state = model.state_dict()
+    assert {"lattice.transitions", "lattice.start", "lattice.end", "adam.0.exp_avg"} <= set(state)
+    loaded = reward_model(seed=1)  # the same frozen encoder (the run's start policy) ...
+    with torch.no_grad():  # ... and other potentials, which the state must overwrite
+        for p in loaded.networks.parameters():
+            p.normal_(0.0, 1.0)
+    assert not torch.allclose(loaded.token_rewards(expert), model.token_rewards(expert))
+    loaded.load_state_dict(state)
+    torch.testing.assert_close(loaded.token_rewards(expert), model.token_rewards(expert))
+    # The next step is the same step: Adam's moments came back too.
+    assert loaded.update(expert, expert) == model.update(expert, expert)
