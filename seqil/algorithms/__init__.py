@@ -38,6 +38,7 @@ ALGORITHMS: dict[str, tuple[str, str]] = {
     "bc_airl": ("seqil.algorithms.airl", "BCAIRLConfig"),
     "maxent_irl": ("seqil.algorithms.maxent_irl", "MaxEntIRLConfig"),
     "bc_maxent_irl": ("seqil.algorithms.maxent_irl", "BCMaxEntIRLConfig"),
+    "iqlearn": ("seqil.algorithms.iqlearn", "IQLearnConfig"),
 }
 
 

@@ -37,6 +37,8 @@ ALGORITHM_LINES = {
     "maxent_irl": "MaxEnt IRL (Ziebart et al. 2008): p(ζ) ∝ exp R(ζ), the demonstrations' "
     "likelihood ascended (exact on a tag lattice, else importance-sampled), policy on r − log π",
     "bc_maxent_irl": "MaxEnt IRL with one behaviour-cloning step after every RL step",
+    "iqlearn": "inverse soft-Q imitation (Garg et al. 2021): logits as soft Q-values, MLE plus "
+    "λ (Q − γ V')² on the implied reward",
     "red": "random expert distillation (Wang et al. 2019): reward exp(−σ‖f̂(s, a) − f(s, a)‖²) "
     "from a predictor of a fixed random network trained on expert pairs",
     "bc_red": "random expert distillation with one behaviour-cloning step after every RL step",
