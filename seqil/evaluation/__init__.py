@@ -12,12 +12,13 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from seqil.errors import SeqilError
 
-__all__ = ["load_policy", "run_evaluation"]
+__all__ = ["RunSplit", "load_policy", "load_run_split", "run_evaluation"]
 
 
 def load_policy(model_dir: str, *, trust_remote_code: bool = False) -> tuple[Any, Any]:
@@ -58,38 +59,39 @@ def _check_model_path(model: str, task: str | None) -> None:
         raise SeqilError(f"{model} is an evaluation report, not a run{hint}")
 
 
-def run_evaluation(
+@dataclass(frozen=True)
+class RunSplit:
+    """A saved policy with the split it is evaluated on (``load_run_split``)."""
+
+    task: Any
+    task_name: str
+    options: dict[str, Any]
+    raw: Any
+    encoded: Any
+    model: Any
+    tokenizer: Any
+    data: str | None
+    dataset: str | None
+
+
+def load_run_split(
     model: str,
     *,
     task: str | None = None,
     data: str | None = None,
     dataset: str | None = None,
     split: str = "test",
-    beams: Sequence[int] = (1,),
     max_examples: int | None = None,
-    output: str | None = None,
-    teacher: str | None = None,
     task_options: dict[str, Any] | None = None,
-    batch_size: int = 64,
-    min_count: int = 10,
     trust_remote_code: bool = False,
-    progress: bool = True,
-) -> dict[str, Any]:
-    """Evaluate a saved policy on a split and (with ``output``) write the report folder.
-
-    The task, its options and the data default to those saved with a seqil run
-    (``config.seqil.json``), so ``run_evaluation("runs/dagger")`` evaluates a run on the
-    test split of the data it was trained on. Returns the report dict.
-    """
-    import torch
-
-    from seqil.evaluation.evaluate import evaluate_exposure
-    from seqil.evaluation.policies import ModelPolicy
-    from seqil.evaluation.report import build_report, write_report
+    beams: Sequence[int] = (1,),
+) -> RunSplit:
+    """The policy of a run folder (or a saved / hub model with ``task``), and a split of its
+    task's data — the task, options and data saved with the run unless given — raw and
+    encoded with the policy's tokenizer, the first ``max_examples`` rows."""
     from seqil.runs import read_run_config
     from seqil.tasks import get_task
 
-    started = time.perf_counter()
     _check_model_path(model, task)
     saved = read_run_config(model)
     task_name = task or saved.get("task")
@@ -134,6 +136,48 @@ def run_evaluation(
         why = f": it was trained for task {trained!r}" if trained and trained != task_name else ""
         raise SeqilError(f"the tokenizer of {model} {problem}{why}")
     encoded = the_task.encode(raw, tokenizer)
+    return RunSplit(the_task, task_name, options, raw, encoded, policy_model, tokenizer,
+                    data, dataset)  # fmt: skip
+
+
+def run_evaluation(
+    model: str,
+    *,
+    task: str | None = None,
+    data: str | None = None,
+    dataset: str | None = None,
+    split: str = "test",
+    beams: Sequence[int] = (1,),
+    max_examples: int | None = None,
+    output: str | None = None,
+    teacher: str | None = None,
+    task_options: dict[str, Any] | None = None,
+    batch_size: int = 64,
+    min_count: int = 10,
+    trust_remote_code: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluate a saved policy on a split and (with ``output``) write the report folder.
+
+    The task, its options and the data default to those saved with a seqil run
+    (``config.seqil.json``), so ``run_evaluation("runs/dagger")`` evaluates a run on the
+    test split of the data it was trained on. Returns the report dict.
+    """
+    import torch
+
+    from seqil.evaluation.evaluate import evaluate_exposure
+    from seqil.evaluation.policies import ModelPolicy
+    from seqil.evaluation.report import build_report, write_report
+
+    started = time.perf_counter()
+    loaded = load_run_split(
+        model, task=task, data=data, dataset=dataset, split=split, max_examples=max_examples,
+        task_options=task_options, trust_remote_code=trust_remote_code, beams=beams,
+    )  # fmt: skip
+    the_task, task_name, options = loaded.task, loaded.task_name, loaded.options
+    raw, encoded = loaded.raw, loaded.encoded
+    policy_model, tokenizer = loaded.model, loaded.tokenizer
+    data, dataset = loaded.data, loaded.dataset
     vocab = int(policy_model.config.vocab_size)
     teacher_policy = None
     if teacher is not None:
