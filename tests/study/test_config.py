@@ -142,6 +142,21 @@ def test_the_shipped_talk_grid() -> None:
                 assert part.startswith("../shared/data/"), part
 
 
+def test_the_shipped_irl_study_shares_the_talk_grids_budgets() -> None:
+    """studies/irl.yaml (issue 19): the lecture's learners beside BC at the talk's budgets."""
+    config = load_study(ROOT / "studies" / "irl.yaml")
+    talk = load_study(ROOT / "studies" / "talk.yaml")
+    assert [lr.name for lr in config.learners] == [
+        "bc", "bc_continued", "maxent_irl", "bc_maxent_irl", "iqlearn",
+    ]  # fmt: skip
+    assert config.seeds == (0, 1, 2, 3, 4)
+    for task in config.tasks:
+        same = talk.task(task.name)
+        assert (task.options, task.learner_options, task.task_options, task.data) == (
+            same.options, same.learner_options, same.task_options, same.data,
+        )  # fmt: skip
+
+
 def test_the_shipped_tiny_study() -> None:
     config = load_study(ROOT / "studies" / "tiny.yaml")
     assert [t.name for t in config.tasks] == ["descramble"] and config.tasks[0].data is None
