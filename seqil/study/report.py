@@ -335,11 +335,17 @@ def _condition(
     }
 
 
+#: The row name of the equal-steps BC control (see ``_pairs``).
+BC_CONTINUED = "bc_continued"
+
+
 def _pairs(names: Sequence[str]) -> list[tuple[str, str, str]]:
     """(X, Y, kind): every ``bc_X`` over its ``X``; every other ``bc_X`` over ``bc_cr``, the
     control (on a fixed-length task cr's reward is constant, so bc_cr is BC at half the BC
     steps: a bc_X at or below it says X's RL half adds nothing or hurts); then every
-    learner over ``bc``."""
+    learner over ``bc``; and where the study has a ``bc_continued`` row (BC trained on from
+    the BC init for the other rows' extra steps: studies/talk.yaml), every learner over it,
+    the equal-steps comparison with BC."""
     present = set(names)
     from seqil.algorithms import ALGORITHMS
 
@@ -350,6 +356,9 @@ def _pairs(names: Sequence[str]) -> list[tuple[str, str, str]]:
         pairs += [(n, "bc_cr", "bc_X over bc_cr") for n in bc_x if n != "bc_cr"]
     if "bc" in present:
         pairs += [(n, "bc", "X over bc") for n in names if n != "bc"]
+    if BC_CONTINUED in present:
+        pairs += [(n, BC_CONTINUED, f"X over {BC_CONTINUED}") for n in names
+                  if n not in ("bc", BC_CONTINUED)]  # fmt: skip
     return pairs
 
 

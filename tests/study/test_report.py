@@ -218,6 +218,12 @@ def test_every_bc_x_is_also_compared_with_the_bc_cr_control() -> None:
     assert not any(x == "bc_cr" and y == "bc_cr" for x, y, _ in pairs)
     assert ("bc_gail", "gail", "bc_X over X") in pairs and ("gail", "bc", "X over bc") in pairs
     assert not any(y == "bc_cr" for _, y, _ in _pairs(["bc", "gail", "bc_gail"]))
+    # The equal-steps control: every learner but bc over bc_continued, which is no bc_X.
+    pairs = _pairs(["bc", "bc_continued", "gail", "bc_gail"])
+    over = [x for x, y, _ in pairs if y == "bc_continued"]
+    assert over == ["gail", "bc_gail"]
+    assert ("bc_continued", "bc", "X over bc") in pairs
+    assert not any(x == "bc_continued" and kind == "bc_X over X" for x, _, kind in pairs)
 
 
 def test_a_learner_missing_a_task_is_left_out_of_the_aggregate(tmp_path: Path) -> None:
