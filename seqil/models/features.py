@@ -60,6 +60,23 @@ def decoder_states(
         decoder_input_ids: [B, T] [start] + prefix; columns past a row's prefix may hold
             padding (their features are computed and meaningless: the caller drops them).
     """
+    if model.training:
+        raise SeqilError(
+            "state features come from a frozen policy: put the model in eval mode first"
+        )
+    get_encoder = getattr(model, "get_encoder", None)
+    get_decoder = getattr(model, "get_decoder", None)
+    if callable(get_encoder) and callable(get_decoder):
+        # The encoder and decoder stacks alone: the output layer's scores over the whole
+        # vocabulary are not needed (py-spy: most of RED's pre-fit was that head). The
+        # decoder stack's last hidden state is the model's last decoder hidden state.
+        encoded = get_encoder()(input_ids=input_ids, attention_mask=attention_mask)
+        decoded = get_decoder()(
+            input_ids=decoder_input_ids,
+            encoder_hidden_states=encoded.last_hidden_state,
+            encoder_attention_mask=attention_mask,
+        )
+        return decoded.last_hidden_state.float()
     hidden, _ = decoder_pass(
         model,
         input_ids=input_ids,

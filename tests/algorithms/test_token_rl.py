@@ -446,7 +446,9 @@ def test_the_expert_pairs_features_come_from_a_per_example_cache(tmp_path: Path)
     objective.loss(model, first, torch.tensor([0, 1]), 0)
     assert set(objective._expert_features) == {0, 1}
     calls = []
-    handle = features.model.register_forward_hook(lambda *args: calls.append(1))
+    # The feature pass runs the decoder stack once per batch of rows it computes.
+    decoder = features.model.get_decoder()
+    handle = decoder.register_forward_hook(lambda *args: calls.append(1))
     again = Collator(prepared.pad_id)([rows[1], rows[0]])  # cached rows only, swapped
     objective.loss(model, again, torch.tensor([1, 0]), 1)
     assert len(calls) == 1  # the samples' pairs only: the expert's came from the cache

@@ -231,6 +231,25 @@ def test_cached_features_equal_teacher_forced(model) -> None:
     torch.testing.assert_close(torch.cat(steps, dim=1), full, atol=1e-5, rtol=1e-5)
 
 
+def test_features_skip_the_output_layer_and_equal_the_full_pass(model) -> None:
+    """decoder_states runs the encoder and decoder stacks only; its numbers are exactly
+    the full model pass's last decoder hidden state, and the output layer never runs."""
+    from seqil.models.features import decoder_pass
+
+    x = torch.tensor(SOURCES)
+    mask = torch.ones_like(x)
+    decoder = torch.tensor([[0, *r] for r in REFERENCES])
+    with torch.no_grad():
+        full, _ = decoder_pass(model, input_ids=x, attention_mask=mask, decoder_input_ids=decoder)
+    calls = []
+    handle = model.get_output_embeddings().register_forward_hook(lambda *a: calls.append(1))
+    try:
+        fast = decoder_states(model, x, mask, decoder)
+    finally:
+        handle.remove()
+    assert calls == [] and torch.equal(fast, full)
+
+
 def test_every_decoded_action_is_allowed(model) -> None:
     """A mask that forbids what the neighbours vote for still yields allowed outputs."""
     from seqil.mdp.rollin import roll_in
