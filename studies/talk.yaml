@@ -20,7 +20,9 @@
 #     (README setting: all 20k, 1,250 steps);
 #   - descramble (polarity + OpenNMT, first 8 tokens): all 17.6k sentences, batch 32,
 #     S = 1,500, P = 100 (README setting: 3,857 steps);
-#   - summarize (SciTLDR-A, trigram blocking): batch 16, S = 600, P = 40 (README: 1,500).
+#   - summarize (SciTLDR-A, trigram blocking): batch 16, S = 600, P = 20 (README: 1,500):
+#     a summarisation RL step costs ~1.5 s (k = 2 samples of up to 64 tokens), so 20 more
+#     steps per row is what fits the two hours; it measures what a short fine-tune does.
 # - Reward learners draw k = 2 samples per source (recipes: 4); RED pre-fits its predictor
 #   for at most 5 epochs (default 30, stopped early on a held-out plateau either way).
 # - DRIL's ensemble: 3 members (recipes: 5), each the BC init fine-tuned for a quarter epoch
@@ -62,7 +64,7 @@ tasks:
     data: ../shared/data/scitldr_a
     metric: rougeL
     task_options: {no_repeat_ngram_size: 3}
-    options: {max_steps: 40, learning_rate: 0.002, per_device_train_batch_size: 16,
+    options: {max_steps: 20, learning_rate: 0.002, per_device_train_batch_size: 16,
               max_eval_examples: 50}
     learner_options:
       bc: {max_steps: 600}
