@@ -43,6 +43,7 @@ from seqil.algorithms.trainer import finish_run, make_trainer
 from seqil.errors import SeqilError
 from seqil.mdp.actions import state_masks
 from seqil.mdp.batching import IGNORE_INDEX
+from seqil.mdp.soft_q import implied_rewards, next_values, soft_values
 from seqil.runs import check_not_clobbering
 
 ACTION_SETS = ("allowed", "vocabulary")
@@ -83,42 +84,6 @@ class IQLearnConfig(ImitationConfig):
 
 
 # ---------------------------------------------------------------------- by-hand pieces
-def soft_values(logits: torch.Tensor, allowed: torch.Tensor | None) -> torch.Tensor:
-    """[B, T] V(s_t) = logsumexp_a Q(s_t, a) over the allowed actions (all when None).
-
-    Args: logits [B, T, V] (the Q-values); allowed [B, T, V] bool or None."""
-    q = logits.float()
-    if allowed is not None:
-        q = q.masked_fill(~allowed, float("-inf"))
-    return torch.logsumexp(q, dim=-1)
-
-
-def next_values(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """[B, T] V(s_{t+1}) along each row: V at the next position, 0 after a row's last pair
-    (the terminal state after EOS or truncation). ``mask`` [B, T]: the pairs that exist."""
-    following = torch.cat([mask[:, 1:], torch.zeros_like(mask[:, :1])], dim=1) & mask
-    shifted = torch.cat([values[:, 1:], torch.zeros_like(values[:, :1])], dim=1)
-    return torch.where(following, shifted, torch.zeros_like(values))
-
-
-def implied_rewards(
-    logits: torch.Tensor,
-    actions: torch.Tensor,
-    mask: torch.Tensor,
-    allowed: torch.Tensor | None,
-    discount: float,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(r [B, T] = Q(s_t, a_t) − γ V(s_{t+1}), log π(a_t | s_t) [B, T], V [B, T]); 0 where
-    ``mask`` is off. ``actions`` [B, T] (any value where masked off)."""
-    values = soft_values(logits, allowed)
-    safe = torch.where(mask, actions, torch.zeros_like(actions))
-    q = logits.float().gather(-1, safe.unsqueeze(-1)).squeeze(-1)
-    reward = q - discount * next_values(values, mask)
-    log_pi = q - values
-    zero = torch.zeros_like(reward)
-    return torch.where(mask, reward, zero), torch.where(mask, log_pi, zero), values
-
-
 def iq_loss_sum(
     logits: torch.Tensor,
     labels: torch.Tensor,

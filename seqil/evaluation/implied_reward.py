@@ -62,9 +62,9 @@ def sample_rewards(
     generator: torch.Generator,
 ) -> tuple[list[list[int]], torch.Tensor]:
     """(the B·k samples' token ids, EOS stripped; [B·k] their accumulated implied rewards)."""
-    from seqil.algorithms.iqlearn import implied_rewards
     from seqil.mdp.actions import state_masks
     from seqil.mdp.rollin import roll_in
+    from seqil.mdp.soft_q import implied_rewards
 
     source = input_ids.repeat_interleave(samples, dim=0)
     attention = attention_mask.repeat_interleave(samples, dim=0)
@@ -112,17 +112,15 @@ def measure(
     seed: int = 0,
 ) -> dict[str, Any]:
     """Both measurements for a run folder; one entry per temperature."""
-    from seqil.algorithms.data import Collator
     from seqil.evaluation import load_run_split
     from seqil.mdp.actions import TaskActions
-    from seqil.mdp.batching import IGNORE_INDEX
+    from seqil.mdp.batching import IGNORE_INDEX, pad_batch
 
     if samples < 2:
         raise SeqilError(f"--samples must be >= 2 (a correlation within a source), got {samples}")
     loaded = load_run_split(run, split=split, max_examples=max_examples)
     task, tokenizer, model = loaded.task, loaded.tokenizer, loaded.model.eval()
     actions = TaskActions(task, tokenizer, int(model.config.vocab_size))
-    collate = Collator(int(tokenizer.pad_token_id))
     rows = loaded.encoded.select_columns(["input_ids", "labels"])
     references = [list(r) for r in loaded.raw["references"]]
     eos, pad = int(tokenizer.eos_token_id), int(tokenizer.pad_token_id)
@@ -143,11 +141,10 @@ def measure(
         with torch.no_grad():
             for begin in range(0, len(rows), batch_size):
                 chunk = rows[begin : begin + batch_size]
-                batch = collate(
-                    [{k: chunk[k][i] for k in chunk} for i in range(len(chunk["labels"]))]
-                )
+                input_ids = pad_batch(chunk["input_ids"], pad)
+                attention_mask = (input_ids != pad).long()
                 outputs, total = sample_rewards(
-                    model, actions, batch["input_ids"], batch["attention_mask"],
+                    model, actions, input_ids, attention_mask,
                     samples=samples, temperature=float(temperature),
                     max_length=task.max_target_length, eos_id=eos, pad_id=pad,
                     discount=discount, generator=generator,
