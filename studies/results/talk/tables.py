@@ -32,7 +32,9 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for task in condition["tasks"]:
         check = task["bc_check"]
-        bc = next(lr for lr in task["learners"] if lr["name"] == "bc")
+        bc = next((lr for lr in task["learners"] if lr["name"] == "bc"), None)
+        if bc is None or check is None:
+            continue
         gap = check["gap"]
         gap_text = f"{gap['mean']:+.3f}"
         if gap.get("low") is not None:
