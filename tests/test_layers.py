@@ -46,11 +46,14 @@ PURE = {"oracles", "metrics"}
 #: of each that other families may import (their shared machinery); a family's learners
 #: are its own. The machinery at ``seqil/algorithms/*.py`` imports no family at all.
 FAMILIES = {
-    "imitation": set(),
+    # The multitask learners run BC or DAgger over a task family (and will run them as
+    # the inner loop of meta-learning): those two are imitation's shared modules.
+    "imitation": {"bc", "dagger"},
     "rl": {"common", "rewards"},
     "reward_learning": {"token_rl"},
     "irl": set(),
     "lazy": set(),
+    "multitask": set(),
 }
 
 

@@ -74,7 +74,11 @@ def collect(
         )
         # The expert's cursor lives where the roll-in runs; the host copies label below.
         expert = OracleExpert(
-            prepared.oracle, references.to(device), ref_lengths.to(device), prepared.eos_id
+            prepared.oracle,
+            references.to(device),
+            ref_lengths.to(device),
+            prepared.eos_id,
+            sources=input_ids.to(device),
         )
         rollin = roll_in(
             model,
@@ -94,7 +98,7 @@ def collect(
         tokens = rollin.tokens.cpu()
         lengths = rollin.lengths.cpu()
         content = lengths - rollin.finished.cpu().long()
-        labels = prepared.oracle.label(tokens, content, references, ref_lengths)
+        labels = prepared.oracle.label(tokens, content, references, ref_lengths, sources=input_ids)
         targets = labels.targets(ignore_index=IGNORE_INDEX)
         # State t is the prefix tokens[:t]; the decoder sees it as [start] + tokens[:t].
         decoder_inputs = torch.cat(

@@ -5,10 +5,12 @@ See docs/design.md §4.1.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import torch
 
+from seqil.errors import SeqilError
 from seqil.mdp.batching import IGNORE_INDEX, pad_batch
 
 
@@ -51,3 +53,60 @@ class Collator:
                 eos[i, :t] = torch.as_tensor(f["cost_eos"], dtype=torch.float)
             batch["cost_ref"], batch["cost_other"], batch["cost_eos"] = ref, other, eos
         return batch
+
+
+TASK_BATCHINGS = ("per_task", "mixed")
+"""How a task family's training batches are drawn: every batch from one task, or mixed."""
+
+
+def task_schedule(
+    tasks: Sequence[int],
+    probabilities: Sequence[float],
+    *,
+    batches: int,
+    batch_size: int,
+    per_task: bool,
+    seed: int,
+) -> list[int]:
+    """Row indices in training order for ``batches`` batches of ``batch_size`` rows over a
+    task family's rows (``tasks[r]`` is row r's task index).
+
+    ``per_task``: each batch's task is drawn with ``probabilities``, then its rows from that
+    task; otherwise each row's task is drawn, so a batch mixes tasks. Within a task the rows
+    are drawn without replacement, reshuffled after each pass over them, so every row is
+    used before any is used twice. Seeded: the same arguments give the same order.
+    """
+    import numpy as np
+
+    if batches < 0 or batch_size < 1:
+        raise SeqilError(f"need batches >= 0 and batch_size >= 1, got {batches}, {batch_size}")
+    tasks = np.asarray(tasks, dtype=np.int64)
+    probabilities = np.asarray(probabilities, dtype=float)
+    if tasks.size and (tasks.min() < 0 or tasks.max() >= len(probabilities)):
+        raise SeqilError(f"task indices outside 0..{len(probabilities) - 1}")
+    rows = [np.flatnonzero(tasks == i) for i in range(len(probabilities))]
+    empty = [i for i, r in enumerate(rows) if not len(r) and probabilities[i] > 0]
+    if empty:
+        raise SeqilError(f"task(s) {empty} have probability > 0 but no rows")
+    rng = np.random.default_rng(seed)
+    pools = [rng.permutation(r) for r in rows]
+    used = [0] * len(rows)
+
+    def take(task: int, n: int) -> list[int]:
+        out: list[int] = []
+        while len(out) < n:
+            if used[task] == len(pools[task]):
+                pools[task], used[task] = rng.permutation(rows[task]), 0
+            step = min(n - len(out), len(pools[task]) - used[task])
+            out.extend(pools[task][used[task] : used[task] + step].tolist())
+            used[task] += step
+        return out
+
+    order: list[int] = []
+    if per_task:
+        for task in rng.choice(len(rows), size=batches, p=probabilities):
+            order.extend(take(int(task), batch_size))
+    else:
+        for task in rng.choice(len(rows), size=batches * batch_size, p=probabilities):
+            order.extend(take(int(task), 1))
+    return order

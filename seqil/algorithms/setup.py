@@ -79,10 +79,10 @@ def prepare(
     task = get_task(config.task, **config.task_kwargs())
     train_raw = task.load(config.source, split="train")
     if config.max_train_examples is not None:
-        train_raw = train_raw.select(range(min(config.max_train_examples, len(train_raw))))
+        train_raw = task.head(train_raw, config.max_train_examples)
     eval_raw = task.load(config.source, split=config.eval_split)
     if config.max_eval_examples is not None:
-        eval_raw = eval_raw.select(range(min(config.max_eval_examples, len(eval_raw))))
+        eval_raw = task.head(eval_raw, config.max_eval_examples)
     _check_not_empty(config, train_raw, "train")
     _check_not_empty(config, eval_raw, config.eval_split)
 

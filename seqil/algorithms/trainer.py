@@ -28,6 +28,7 @@ from seqil.mdp.actions import rollin_state_actions
 from seqil.mdp.batching import IGNORE_INDEX, strip_reference
 from seqil.mdp.token_errors import token_errors
 from seqil.runs import push_run, save_run
+from seqil.tasks.family import MultiTask
 
 
 class ImitationTrainer(SeqilTrainerMixin, Seq2SeqTrainer):
@@ -43,6 +44,8 @@ class ImitationTrainer(SeqilTrainerMixin, Seq2SeqTrainer):
         input_hooks, loss_hook, log_providers: installed through
             :class:`~seqil.algorithms.hooks.SeqilTrainerMixin` (scheduled sampling rewrites
             decoder inputs with an input hook; the RL learners' objective is a loss hook).
+        in_order: read the training rows in dataset order (a task family's schedule has
+            already drawn and ordered them, ``family_schedule``) instead of shuffling.
     """
 
     def __init__(
@@ -54,9 +57,11 @@ class ImitationTrainer(SeqilTrainerMixin, Seq2SeqTrainer):
         input_hooks: Sequence[InputHook] = (),
         loss_hook: LossHook | None = None,
         log_providers: Sequence[LogProvider] = (),
+        in_order: bool = False,
         **kwargs: Any,
     ) -> None:
         super().__init__(*args, **kwargs)
+        self.in_order = in_order
         if soft_temperature <= 0:
             raise SeqilError(f"soft_temperature must be > 0, got {soft_temperature}")
         self.soft_temperature = soft_temperature
@@ -65,6 +70,12 @@ class ImitationTrainer(SeqilTrainerMixin, Seq2SeqTrainer):
         self.seqil_input_hooks = list(input_hooks)
         self.seqil_loss_hook = loss_hook
         self.seqil_log_providers = list(log_providers)
+
+    def _get_train_sampler(self, train_dataset: Any = None) -> Any:
+        if self.in_order:
+            dataset = train_dataset if train_dataset is not None else self.train_dataset
+            return torch.utils.data.SequentialSampler(dataset)
+        return super()._get_train_sampler(train_dataset)
 
     def base_loss(
         self,
@@ -145,11 +156,16 @@ def make_trainer(
     **kwargs: Any,
 ) -> ImitationTrainer:
     """An ``ImitationTrainer`` on ``train_dataset`` with the engine's collator and the
-    task's allowed actions (for soft targets; ``actions=`` in ``kwargs`` overrides them)."""
+    task's allowed actions (for soft targets; ``actions=`` in ``kwargs`` overrides them).
+    For a task family the rows are first drawn and ordered by ``family_schedule``."""
     kwargs.setdefault("actions", prepared.action_mask())
+    args = args or prepared.config
+    if isinstance(prepared.task, MultiTask):
+        train_dataset, args = family_schedule(prepared, train_dataset, args)
+        kwargs["in_order"] = True
     return ImitationTrainer(
         model=prepared.model,
-        args=args or prepared.config,
+        args=args,
         train_dataset=train_dataset,
         data_collator=kwargs.pop("data_collator", None) or Collator(prepared.pad_id),
         processing_class=prepared.tokenizer,
@@ -157,6 +173,46 @@ def make_trainer(
         eos_id=prepared.eos_id,
         **kwargs,
     )
+
+
+def family_schedule(prepared: Prepared, dataset: Any, args: Any) -> tuple[Any, Any]:
+    """A task family's training rows in the order they are trained on, and ``args`` with
+    the ``max_steps`` they fill.
+
+    The run's step budget (``max_steps``, or epochs × updates per epoch over ``dataset``) is
+    laid out up front as batches drawn by ``task_schedule``: task i with p_i ∝ (w_i n_i)^(1/T)
+    (``task_sampling``: proportional is T = 1, temperature is ``sampling_temperature``),
+    one task per batch or mixed (``task_batching``).
+    """
+    import copy
+    import math
+
+    from seqil.algorithms.data import task_schedule
+    from seqil.tasks.family import task_probabilities
+
+    task = prepared.task
+    rows = task.row_tasks(dataset["input_ids"], prepared.tokenizer)
+    counts = [rows.count(i) for i in range(len(task.members))]
+    sampling = getattr(args, "task_sampling", "proportional")
+    temperature = (
+        float(getattr(args, "sampling_temperature", 1.0)) if sampling == "temperature" else 1.0
+    )
+    probabilities = task_probabilities(counts, [m.weight for m in task.members], temperature)
+    world = max(1, int(getattr(args, "world_size", 1) or 1))
+    accumulation = max(1, int(args.gradient_accumulation_steps))
+    batch = int(args.per_device_train_batch_size)
+    if args.max_steps and args.max_steps > 0:
+        steps = int(args.max_steps)
+    else:
+        per_epoch = math.ceil(math.ceil(len(dataset) / (batch * world)) / accumulation)
+        steps = max(1, math.ceil(args.num_train_epochs * max(1, per_epoch)))
+    order = task_schedule(
+        rows, probabilities, batches=steps * accumulation * world, batch_size=batch,
+        per_task=getattr(args, "task_batching", "per_task") == "per_task", seed=int(args.seed),
+    )  # fmt: skip
+    args = copy.copy(args)
+    args.max_steps = steps
+    return dataset.select(order), args
 
 
 def evaluate_policy(
@@ -170,6 +226,8 @@ def evaluate_policy(
     """
     dataset = prepared.eval if dataset is None else dataset
     raw = prepared.eval_raw if raw is None else raw
+    if isinstance(prepared.task, MultiTask):
+        return evaluate_family(prepared, dataset, raw)
     outputs = prepared.decode(dataset)
     predictions = [prepared.task.decode(o, prepared.tokenizer) for o in outputs]
     references = [list(r) for r in raw["references"]]
@@ -202,6 +260,38 @@ def evaluate_policy(
     for name, values in scores.items():
         for record, value in zip(records, values, strict=True):
             record[name] = value
+    return metrics, records
+
+
+def evaluate_family(
+    prepared: Prepared, dataset: Any, raw: Any
+) -> tuple[dict[str, float], list[dict[str, Any]]]:
+    """:func:`evaluate_policy` per task of a family: ``<task>/<metric>`` for every task,
+    then the summary — ``score`` (the mean of the tasks' headline metrics), ``tf_error`` /
+    ``fr_error`` / ``error_gap`` (means over tasks) and ``examples``."""
+    from dataclasses import replace
+
+    family = prepared.task
+    metrics: dict[str, float] = {}
+    records: list[dict[str, Any]] = []
+    headline, errors = [], {"tf_error": [], "fr_error": [], "error_gap": []}
+    for member in family.members:
+        task = family.member_task(member.name)
+        view = replace(prepared, task=task, oracle=task.oracle(prepared.tokenizer))
+        task_metrics, task_records = evaluate_policy(
+            view, family.rows_of(dataset, member.name), family.rows_of(raw, member.name)
+        )
+        metrics.update({f"{member.name}/{key}": value for key, value in task_metrics.items()})
+        records.extend({"task": member.name, **record} for record in task_records)
+        if member.metric in task_metrics:
+            headline.append(task_metrics[member.metric])
+        for key, values in errors.items():
+            if task_metrics.get(key) is not None:
+                values.append(task_metrics[key])
+    metrics["score"] = float(sum(headline) / len(headline)) if headline else float("nan")
+    for key, values in errors.items():
+        metrics[key] = float(sum(values) / len(values)) if values else float("nan")
+    metrics["examples"] = float(len(dataset))
     return metrics, records
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from seqil.errors import SeqilError
+from seqil.tasks.family import MultiTask
 
 __all__ = [
     "LATTICE_DECODE",
@@ -127,7 +128,7 @@ def load_run_split(
         raise SeqilError(f"--max-examples must be >= 1, got {max_examples}")
     raw = the_task.load(source, split=split)
     if max_examples is not None:
-        raw = raw.select(range(min(max_examples, len(raw))))
+        raw = the_task.head(raw, max_examples)  # a family: the first N of each task
 
     policy_model, tokenizer = load_policy(model, trust_remote_code=trust_remote_code)
     widths = sorted(set(int(b) for b in beams))
@@ -219,6 +220,12 @@ def run_evaluation(
         if teacher_tokenizer.get_vocab() != tokenizer.get_vocab():
             raise SeqilError(f"the teacher {teacher} uses another tokenizer than {model}")
         teacher_policy = ModelPolicy(teacher_model, tokenizer.pad_token_id)
+    if isinstance(the_task, MultiTask):
+        return _evaluate_family(
+            loaded, model, split=split, beams=beams, teacher=teacher_policy,
+            batch_size=batch_size, min_count=min_count, output=output, progress=progress,
+            started=started, teacher_name=teacher,
+        )  # fmt: skip
     with torch.no_grad():
         others = lattice_policy_outputs(model, policy_model, the_task, tokenizer, encoded,
                                         batch_size=batch_size)  # fmt: skip
@@ -251,3 +258,77 @@ def run_evaluation(
     if output:
         write_report(report, result.records, output)
     return report
+
+
+def _evaluate_family(
+    loaded: RunSplit,
+    model: str,
+    *,
+    split: str,
+    beams: Sequence[int],
+    teacher: Any,
+    batch_size: int,
+    min_count: int,
+    output: str | None,
+    progress: bool,
+    started: float,
+    teacher_name: str | None,
+) -> dict[str, Any]:
+    """A multitask run: one exposure-bias report per task (each task's rows, its own
+    mask, oracle and metrics; under ``output/<task>/``) and the family report over them
+    (``output/report.json`` with every task's report and the summary table)."""
+    import torch
+
+    from seqil.evaluation.evaluate import evaluate_exposure
+    from seqil.evaluation.policies import ModelPolicy
+    from seqil.evaluation.report import (
+        FAMILY_REPORT_FORMAT,
+        REPORT_VERSION,
+        build_report,
+        family_summary,
+        write_family_report,
+        write_report,
+    )
+
+    family = loaded.task
+    policy = ModelPolicy(loaded.model, loaded.tokenizer.pad_token_id)
+    vocab = int(loaded.model.config.vocab_size)
+    reports: dict[str, Any] = {}
+    for member in family.members:
+        task = family.member_task(member.name)
+        raw = family.rows_of(loaded.raw, member.name)
+        encoded = family.rows_of(loaded.encoded, member.name)
+        if len(raw) == 0:
+            raise SeqilError(f"task {member.name!r} has no {split!r} examples to evaluate")
+        with torch.no_grad():
+            result = evaluate_exposure(
+                policy, task, loaded.tokenizer, encoded, raw, beams=beams, teacher=teacher,
+                batch_size=batch_size, vocab_size=vocab, progress=progress,
+            )  # fmt: skip
+        meta = {
+            "model": str(model), "task": member.name, "seqil_task": member.task,
+            "task_options": dict(member.options), "split": split, "data": member.data,
+            "teacher": teacher_name, "beams": sorted(set(int(b) for b in beams)),
+            "headline_metric": member.metric,
+        }  # fmt: skip
+        report = build_report(
+            result, meta=meta, min_count=min_count, bag_task=member.task == "descramble"
+        )
+        reports[member.name] = report
+        if output:
+            write_report(report, result.records, Path(output) / member.name)
+    family_report = {
+        "format": FAMILY_REPORT_FORMAT,
+        "version": REPORT_VERSION,
+        "model": str(model),
+        "task": family.name,
+        "family": family.family.as_dict(),
+        "split": split,
+        "beams": sorted(set(int(b) for b in beams)),
+        "tasks": reports,
+        "summary": family_summary(reports),
+        "seconds": time.perf_counter() - started,
+    }
+    if output:
+        write_family_report(family_report, output)
+    return family_report

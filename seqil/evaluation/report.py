@@ -35,6 +35,8 @@ from seqil.evaluation.evaluate import ExposureResult
 
 REPORT_FORMAT = "seqil.exposure_report"
 REPORT_VERSION = 1
+FAMILY_REPORT_FORMAT = "seqil.family_report"
+"""A multitask run's report: one exposure report per task and the summary over them."""
 HEADLINE = ("tf_error", "fr_error", "error_gap", "tf_nll")
 
 
@@ -135,8 +137,73 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
+def family_summary(reports: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Per task: its headline metric (greedy), TF / FR error and gap, examples; and the
+    unweighted means over tasks (``mean``: each task counts once, whatever its size)."""
+    rows = []
+    for name, report in reports.items():
+        metric = report.get("headline_metric") or ""
+        greedy = report["metrics"].get("greedy", {})
+        rows.append({
+            "task": name, "metric": metric, "score": greedy.get(metric),
+            "tf_error": report["errors"].get("tf_error"),
+            "fr_error": report["errors"].get("fr_error"),
+            "error_gap": report["errors"].get("error_gap"), "examples": report["examples"],
+        })  # fmt: skip
+
+    def mean(key: str) -> float | None:
+        values = [row[key] for row in rows if row[key] is not None]
+        return float(sum(values) / len(values)) if values else None
+
+    return {
+        "tasks": rows,
+        "mean": {key: mean(key) for key in ("score", "tf_error", "fr_error", "error_gap")},
+    }
+
+
+def family_markdown(report: dict[str, Any]) -> str:
+    """A multitask report for people: one row per task, the means, where each task's own
+    report is."""
+    lines = [
+        f"# Multitask report: {report.get('model', 'policy')}",
+        "",
+        f"Family `{report.get('family', {}).get('name')}`, split `{report.get('split')}`, "
+        f"{len(report['tasks'])} tasks (each with its own report in `<task>/report.md`).",
+        "",
+        "| task | headline metric | score (greedy) | TF error | FR error | FR − TF | examples |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for row in report["summary"]["tasks"]:
+        lines.append(
+            f"| {row['task']} | {row['metric']} | {_fmt(row['score'])} | "
+            f"{_fmt(row['tf_error'])} | {_fmt(row['fr_error'])} | {_fmt(row['error_gap'])} | "
+            f"{row['examples']} |"
+        )
+    mean = report["summary"]["mean"]
+    lines.append(
+        f"| **mean over tasks** | | {_fmt(mean['score'])} | {_fmt(mean['tf_error'])} | "
+        f"{_fmt(mean['fr_error'])} | {_fmt(mean['error_gap'])} | |"
+    )
+    return "\n".join(lines) + "\n"
+
+
+def write_family_report(report: dict[str, Any], out_dir: str | os.PathLike[str]) -> Path:
+    """``report.md`` and ``report.json`` (last) of a multitask report in ``out_dir``."""
+    from seqil.runs import write_json_atomic
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    markdown = out / "report.md.tmp"
+    markdown.write_text(family_markdown(report), encoding="utf-8")
+    os.replace(markdown, out / "report.md")
+    write_json_atomic(out / "report.json", report)
+    return out
+
+
 def to_markdown(report: dict[str, Any]) -> str:
     """The report for people: headline figures, metrics per decode, accumulation table."""
+    if report.get("format") == FAMILY_REPORT_FORMAT:
+        return family_markdown(report)
     lines = [
         f"# Exposure-bias report: {report.get('model', 'policy')}",
         "",

@@ -51,14 +51,21 @@ class OracleExpert:
         oracle: a ``seqil.oracles`` oracle.
         references: [B, M] reference ids (padded); reference_lengths: [B].
         eos_id: returned where the oracle names no token.
+        sources: [B, S] the rows' source ids (a task family's oracle routes by them).
     """
 
     def __init__(
-        self, oracle, references: torch.Tensor, reference_lengths: torch.Tensor, eos_id: int
+        self,
+        oracle,
+        references: torch.Tensor,
+        reference_lengths: torch.Tensor,
+        eos_id: int,
+        sources: torch.Tensor | None = None,
     ) -> None:
         self.oracle = oracle
         self.references, self.reference_lengths = references, reference_lengths
-        self.cursor = oracle.expert_cursor(references, reference_lengths)
+        self.sources = sources
+        self.cursor = oracle.expert_cursor(references, reference_lengths, sources=sources)
         self.device = references.device
         self.eos_id = eos_id
         self._seen = 0
@@ -69,7 +76,9 @@ class OracleExpert:
                 raise SeqilError(f"the roll-in moved from {self.device} to {prefix.device} mid-way")
             self.device = prefix.device
             self.cursor = self.oracle.expert_cursor(
-                self.references.to(self.device), self.reference_lengths.to(self.device)
+                self.references.to(self.device),
+                self.reference_lengths.to(self.device),
+                sources=None if self.sources is None else self.sources.to(self.device),
             )
         while self._seen < prefix.shape[1]:
             # A row is still live at step t when its length grew past t.

@@ -93,11 +93,13 @@ def judge_states(
     input_ids, references = input_ids.cpu(), references.cpu()
     reference_lengths = reference_lengths.cpu()
     tf_actions = masked_argmax(actions, input_ids, references, tf_logits.float().cpu())
-    tf_labels = oracle.label(references, reference_lengths, references, reference_lengths)
+    tf_labels = oracle.label(
+        references, reference_lengths, references, reference_lengths, sources=input_ids
+    )
     tf_ok = tf_labels.is_optimal(fit_actions(tf_actions, tf_labels.num_states, pad_id))
     content = torch.tensor([len(o) for o in outputs], dtype=torch.long)
     tokens = pad_batch([[*o, eos_id] for o in outputs], pad_id)
-    fr_labels = oracle.label(tokens, content, references, reference_lengths)
+    fr_labels = oracle.label(tokens, content, references, reference_lengths, sources=input_ids)
     fr_actions = fit_actions(tokens, fr_labels.num_states, pad_id)
     return StateJudgement(
         tf_ok=tf_ok,

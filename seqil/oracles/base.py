@@ -526,6 +526,7 @@ class Oracle(ABC):
         prefix_lengths: torch.Tensor,
         references: torch.Tensor,
         reference_lengths: torch.Tensor,
+        sources: torch.Tensor | None = None,
     ) -> OracleLabels:
         """Label every state of a batch of roll-ins at once.
 
@@ -535,6 +536,9 @@ class Oracle(ABC):
             prefix_lengths: LongTensor[B], 0 ≤ length ≤ T.
             references: LongTensor[B, M], padded with any value; a trailing EOS is removed.
             reference_lengths: LongTensor[B], 0 ≤ length ≤ M.
+            sources: LongTensor[B, S], the rows' encoded sources. A single task's oracle
+                ignores them; a task family's routed oracle (``seqil.oracles.routed``)
+                reads each row's task from them. Callers that have them pass them.
 
         Returns:
             :class:`OracleLabels` for the states t = 0..T.
@@ -568,9 +572,13 @@ class Oracle(ABC):
         )
 
     def expert_cursor(
-        self, references: torch.Tensor, reference_lengths: torch.Tensor
+        self,
+        references: torch.Tensor,
+        reference_lengths: torch.Tensor,
+        sources: torch.Tensor | None = None,
     ) -> ExpertCursor:
-        """An incremental expert π* for roll-ins over ``references`` [B, M] (see ExpertCursor)."""
+        """An incremental expert π* for roll-ins over ``references`` [B, M] (see ExpertCursor;
+        ``sources`` as in :meth:`label`)."""
         return LabelCursor(self, references, reference_lengths)
 
     def state_costs_batch(

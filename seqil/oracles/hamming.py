@@ -29,7 +29,10 @@ class HammingOracle(Oracle):
     exact = True
 
     def expert_cursor(
-        self, references: torch.Tensor, reference_lengths: torch.Tensor
+        self,
+        references: torch.Tensor,
+        reference_lengths: torch.Tensor,
+        sources: torch.Tensor | None = None,
     ) -> ExpertCursor:
         return HammingCursor(self.eos_id, references, reference_lengths)
 

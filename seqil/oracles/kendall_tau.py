@@ -63,7 +63,10 @@ class KendallTauOracle(Oracle):
     exact = True
 
     def expert_cursor(
-        self, references: torch.Tensor, reference_lengths: torch.Tensor
+        self,
+        references: torch.Tensor,
+        reference_lengths: torch.Tensor,
+        sources: torch.Tensor | None = None,
     ) -> ExpertCursor:
         return KendallTauCursor(self.eos_id, references, reference_lengths)
 

@@ -321,7 +321,10 @@ class SpanOracle(Oracle):
         return ref_costs, other, eos
 
     def expert_cursor(
-        self, references: torch.Tensor, reference_lengths: torch.Tensor
+        self,
+        references: torch.Tensor,
+        reference_lengths: torch.Tensor,
+        sources: torch.Tensor | None = None,
     ) -> ExpertCursor:
         return SpanCursor(self, references, reference_lengths)
 

@@ -9,6 +9,8 @@ name           oracle           metrics                          embedded defaul
                                                                  documentation sentences
 ``summarize``  ``rouge_l``      rouge1, rouge2, rougeL,          constructed sample (pydoc
                                 rougeLsum                        paragraphs, lead sentence)
+``multitask``  ``routed``       per task (``seqil evaluate``     none: every task's data are
+               (each task's)    reports each)                    named in the family file
 =============  ===============  ===============================  ==============================
 
 Each task module's docstring describes its data formats and options; ``Task`` (in
@@ -28,6 +30,7 @@ _REGISTRY: dict[str, str] = {
     "ner": "seqil.tasks.ner:NERTask",
     "descramble": "seqil.tasks.descramble:DescrambleTask",
     "summarize": "seqil.tasks.summarize:SummarizeTask",
+    "multitask": "seqil.tasks.family:MultiTask",
 }
 
 __all__ = ["Task", "TaskOptions", "get_task", "get_task_class", "list_tasks", "option_help"]

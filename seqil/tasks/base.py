@@ -185,6 +185,10 @@ class Task(abc.ABC):
             return self._load_local(paths, split, encoding)
         return self._load_hub(os.fspath(source), split, **kwargs)
 
+    def head(self, dataset: datasets.Dataset, n: int) -> datasets.Dataset:
+        """The first ``n`` rows (a task family takes the first ``n`` of each task)."""
+        return dataset.select(range(min(int(n), len(dataset))))
+
     @abc.abstractmethod
     def _load_default(self, split: str) -> datasets.Dataset:
         """The embedded default data's ``split``."""

@@ -102,6 +102,14 @@ class NEROptions(TaskOptions):
             "entity (the lenient reading of span_f1)"
         },
     )
+    entity_types: Sequence[str] | None = field(
+        default=None,
+        metadata={
+            "help": "keep only these entity types (e.g. [PER]); every tag of another type "
+            "becomes O, and the label set is O plus B-/I- of each kept type: one corpus "
+            "split into entity-type tasks (a task family). None: every type"
+        },
+    )
     synthetic_sizes: tuple[int, int, int] = field(
         default=(400, 100, 100),
         metadata={"help": "sentences in the synthetic default train / validation / test splits"},
@@ -126,6 +134,29 @@ class NEROptions(TaskOptions):
             raise SeqilError(
                 f"iob2_constraints must be true or false, got {self.iob2_constraints!r}"
             )
+        if self.entity_types is not None:
+            if isinstance(self.entity_types, str):
+                raise SeqilError(
+                    f"entity_types must be a list of type names, got the string "
+                    f"{self.entity_types!r} (write [{self.entity_types}])"
+                )
+            kinds = [str(kind) for kind in self.entity_types]
+            bad = [k for k in kinds if not k or "-" in k or " " in k or k == "O"]
+            if not kinds or bad or len(set(kinds)) != len(kinds):
+                raise SeqilError(
+                    "entity_types must be distinct non-empty type names without '-' or "
+                    f"spaces (PER, LOC …), got {list(self.entity_types)!r}"
+                )
+            self.entity_types = tuple(kinds)
+            if self.label_names is not None:
+                outside = [
+                    label for label in self.label_names
+                    if label != "O" and label.partition("-")[2] not in kinds
+                ]  # fmt: skip
+                if outside:
+                    raise SeqilError(
+                        f"label_names {outside} are of types outside entity_types {kinds}"
+                    )
         sizes = tuple(self.synthetic_sizes)
         if len(sizes) != 3 or any(not isinstance(n, int) or n < 1 for n in sizes):
             raise SeqilError(f"synthetic_sizes must be three positive ints, got {sizes!r}")
@@ -241,6 +272,10 @@ class NERTask(Task):
     def __init__(self, options: NEROptions | None = None, **kwargs: Any) -> None:
         super().__init__(options, **kwargs)
         labels = self.options.label_names
+        if labels is None and self.options.entity_types is not None:
+            labels = sort_labels(
+                ["O", *(f"{p}-{kind}" for kind in self.options.entity_types for p in "BI")]
+            )
         self._fixed_labels = labels is not None
         # A given label set keeps its order (it may mirror a model's id2label); a derived one
         # is sorted so that it does not depend on the order the data came in.
@@ -293,8 +328,11 @@ class NERTask(Task):
         if scheme == "auto":
             scheme = detect_scheme(t for _, tags, _ in sentences for t in tags)
         words_col, tags_col = [], []
+        kept = self.options.entity_types
         for words, raw, where in sentences:
             tags = to_iob2(raw, scheme, where, path)
+            if kept is not None:
+                tags = [t if t == "O" or t[2:] in kept else "O" for t in tags]
             if self._fixed_labels:
                 for tag, original, at in zip(tags, raw, where, strict=True):
                     self._check_fixed(tag, original, path, at)
