@@ -49,6 +49,10 @@ ALGORITHMS: dict[str, tuple[str, str]] = {
     "joint": ("seqil.algorithms.multitask.joint", "JointConfig"),
 }
 
+#: The learners that train one policy over a task family (``seqil.tasks.family``): their
+#: recipes live in ``tasks/multitask/configs``, not in each task's folder.
+FAMILY_ALGORITHMS = frozenset({"joint"})
+
 
 def list_algorithms() -> list[str]:
     return sorted(ALGORITHMS)

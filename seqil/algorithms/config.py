@@ -55,6 +55,10 @@ class ImitationConfig(Seq2SeqTrainingArguments):
     vocab_size: int = field(
         default=8000, metadata={"help": "largest vocabulary of a trained tokenizer"}
     )
+    min_frequency: int = field(
+        default=1,
+        metadata={"help": "trained tokenizer: a word seen fewer times in training is <unk>"},
+    )
     d_model: int = field(default=64, metadata={"help": "width of the default tiny T5"})
     num_layers: int = field(
         default=2, metadata={"help": "encoder and decoder layers of the default tiny T5"}
@@ -125,7 +129,7 @@ class ImitationConfig(Seq2SeqTrainingArguments):
             )
         if self.tokenizer_kind not in TOKENIZER_KINDS:
             raise SeqilError(f"tokenizer_kind must be one of {TOKENIZER_KINDS}")
-        for name in ("vocab_size", "d_model", "num_layers"):
+        for name in ("vocab_size", "min_frequency", "d_model", "num_layers"):
             if getattr(self, name) < 1:
                 raise SeqilError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.dropout_rate < 1.0:

@@ -97,7 +97,10 @@ def prepare(
         _ensure_task_tokens(task, tokenizer, model)
     else:
         tokenizer = task.build_tokenizer(
-            train_raw, kind=config.tokenizer_kind, vocab_size=config.vocab_size
+            train_raw,
+            kind=config.tokenizer_kind,
+            vocab_size=config.vocab_size,
+            min_frequency=getattr(config, "min_frequency", 1),
         )
         model = build_default_model(
             len(tokenizer),

@@ -504,10 +504,12 @@ class MultiTask(Task):
         self, dataset: Any, kind: str = "word", vocab_size: int = 8000, min_frequency: int = 1
     ) -> Any:
         """One tokenizer over every task's training text (each through its own task's
-        ``training_texts``), with every task's tags and every prefix token as single ids."""
+        ``training_texts``; a text several tasks share counted once), with every task's
+        tags and every prefix token as single ids."""
         from seqil.models.tokenizer import train_tokenizer
 
         texts: list[str] = []
+        shared: set[str] = set()
         options: dict[str, Any] | None = None
         for member, task in zip(self.members, self.tasks, strict=True):
             if task.inner.name == "ner" and kind != "word":
@@ -515,7 +517,11 @@ class MultiTask(Task):
                     f"task {member.name!r} is ner, which needs a word-level tokenizer "
                     "(tokenizer_kind: word)"
                 )
-            texts.extend(task.training_texts(self.rows_of(dataset, member.name)))
+            # A text two tasks share (the same sentences tagged for two entity types) is
+            # counted once, so min_frequency means what it means for one task.
+            own_texts = list(task.training_texts(self.rows_of(dataset, member.name)))
+            texts.extend(text for text in own_texts if text not in shared)
+            shared.update(own_texts)
             own = task.inner._tokenizer_options(kind)
             if options is not None and own != options:
                 raise SeqilError(

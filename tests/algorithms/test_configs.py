@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from seqil.algorithms import get_algorithm, list_algorithms
+from seqil.algorithms import FAMILY_ALGORITHMS, get_algorithm, list_algorithms
 from seqil.algorithms.config import parse_config
 from seqil.errors import SeqilError
 
@@ -19,7 +19,9 @@ CONFIGS = sorted(REPO.glob("tasks/*/configs/*.yaml"))
 def test_every_task_has_a_config_per_algorithm() -> None:
     for task in ("descramble", "ner", "summarize"):
         names = {p.stem for p in (REPO / "tasks" / task / "configs").glob("*.yaml")}
-        assert set(list_algorithms()) <= names, task
+        assert set(list_algorithms()) - FAMILY_ALGORITHMS <= names, task
+    family = {p.stem for p in (REPO / "tasks" / "multitask" / "configs").glob("*.yaml")}
+    assert family == set(FAMILY_ALGORITHMS)
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: f"{p.parent.parent.name}/{p.name}")
