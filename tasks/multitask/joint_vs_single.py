@@ -125,8 +125,8 @@ def trivial_scores(args: argparse.Namespace, cells: list[dict[str, Any]]) -> dic
     (no span predicted: span F1 0) and, for descrambling, the scrambled source copied
     (its token Kendall τ against the encoded reference), with a single run's tokenizer."""
     from seqil.evaluation import load_run_split
-    from seqil.metrics.ordering import kendall_tau
     from seqil.mdp.batching import strip_reference
+    from seqil.metrics.ordering import kendall_tau
 
     out: dict[str, float] = {}
     for cell in cells:
