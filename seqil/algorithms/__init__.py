@@ -1,10 +1,10 @@
 """The learners, one module each in a folder per family — ``imitation`` (bc, dagger,
 scheduled sampling, AggreVaTe), ``rl`` (sequence-level RL), ``reward_learning`` (the talk's
 learnt-reward learners), ``irl`` (MaxEnt IRL, inverse soft-Q), ``lazy`` (knn, lwl),
-``multitask`` (joint) — on shared machinery kept apart here: ``setup`` (config → task,
-model, data), ``trainer`` (the Trainer and how a run ends), ``losses``, ``data``,
-``hooks``, ``collect``, ``rounds`` and ``features``; the roll-ins and masks they use live
-in ``seqil.mdp``.
+``multitask`` (joint, maml, fomaml, reptile) — on shared machinery kept apart here:
+``setup`` (config → task, model, data), ``trainer`` (the Trainer and how a run ends),
+``losses``, ``data``, ``hooks``, ``collect``, ``rounds`` and ``features``; the roll-ins and
+masks they use live in ``seqil.mdp``.
 
 ``get_algorithm(name)`` returns ``(config class, train function)``; modules are imported on
 demand because they pull in torch and transformers.
@@ -47,11 +47,14 @@ ALGORITHMS: dict[str, tuple[str, str]] = {
     "bc_maxent_irl": ("seqil.algorithms.irl.maxent_irl", "BCMaxEntIRLConfig"),
     "iqlearn": ("seqil.algorithms.irl.iqlearn", "IQLearnConfig"),
     "joint": ("seqil.algorithms.multitask.joint", "JointConfig"),
+    "maml": ("seqil.algorithms.multitask.maml", "MAMLConfig"),
+    "fomaml": ("seqil.algorithms.multitask.fomaml", "FOMAMLConfig"),
+    "reptile": ("seqil.algorithms.multitask.reptile", "ReptileConfig"),
 }
 
 #: The learners that train one policy over a task family (``seqil.tasks.family``): their
 #: recipes live in ``tasks/multitask/configs``, not in each task's folder.
-FAMILY_ALGORITHMS = frozenset({"joint"})
+FAMILY_ALGORITHMS = frozenset({"joint", "maml", "fomaml", "reptile"})
 
 
 def list_algorithms() -> list[str]:

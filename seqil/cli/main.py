@@ -42,6 +42,35 @@ def _build_parser() -> argparse.ArgumentParser:
     train.add_argument("-h", "--help", action="store_true", help="show the learner's options")
     train.set_defaults(func=_cmd_train)
 
+    adapt = sub.add_parser(
+        "adapt",
+        help="adapt a trained run to a task from k demonstrations (few-shot)",
+        description="Fine-tune any run folder (meta-trained, joint or plain) on k "
+        "demonstrations of a task and write a run folder `seqil evaluate` reads. Tokens the "
+        "task needs and the run lacks (new tags, a new task prefix) are added and the "
+        "embeddings resized; the run records which (added_tokens in config.seqil.json).",
+    )
+    adapt.add_argument("--model", required=True, help="the run folder to adapt")
+    adapt.add_argument("--task", required=True, help="a seqil task, or a task of --family")
+    adapt.add_argument("--data", default=None, help="the task's data (paths, comma-separated)")
+    adapt.add_argument("--family", default=None, help="a family file that holds --task")
+    adapt.add_argument("--name", default=None, help="the task's name (prefix) in a family run")
+    adapt.add_argument("--task-options", default=None, help="JSON task options")
+    adapt.add_argument("--shots", type=int, default=5, help="k demonstrations (default 5)")
+    adapt.add_argument("--steps", type=int, default=20, help="optimizer steps (default 20)")
+    adapt.add_argument("--learner", default="bc", help="bc or dagger (default bc)")
+    adapt.add_argument("--rounds", type=int, default=2, help="dagger: roll-in rounds")
+    adapt.add_argument("--beta", type=float, default=0.5, help="dagger: β of round r = beta^r")
+    adapt.add_argument("--optimizer", default="adam", help="sgd or adam (default adam)")
+    adapt.add_argument("--learning-rate", type=float, default=1e-3, help="step size")
+    adapt.add_argument("--batch-size", type=int, default=16, help="demonstrations per step")
+    adapt.add_argument("--seed", type=int, default=0, help="which k, and the batch order")
+    adapt.add_argument("--eval-split", default="validation", help="split scored at the end")
+    adapt.add_argument("--max-eval-examples", type=int, default=500, help="of that split")
+    adapt.add_argument("--output-dir", required=True, help="the adapted run's folder")
+    adapt.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    adapt.set_defaults(func=_cmd_adapt)
+
     evaluate = sub.add_parser(
         "evaluate",
         help="evaluate a trained policy for exposure bias (report.json, report.md, plots)",
@@ -203,6 +232,43 @@ def _cmd_train(args: argparse.Namespace) -> int:
         config.command = " ".join(shlex.quote(w) for w in [*words, *args.rest])
     metrics = train(config)
     print(f"\n{args.algo} on {config.task} ({config.eval_split}), saved in {config.output_dir}:")
+    for key, value in metrics.items():
+        print(f"  {key:<24} {value:.4f}")
+    return 0
+
+
+def _cmd_adapt(args: argparse.Namespace) -> int:
+    import json
+
+    from seqil.errors import SeqilError
+
+    options = {}
+    if args.task_options:
+        try:
+            options = json.loads(args.task_options)
+        except json.JSONDecodeError as error:
+            raise SeqilError(f"--task-options: not valid JSON ({error})") from None
+        if not isinstance(options, dict):
+            raise SeqilError("--task-options: expected a JSON object")
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    from seqil.algorithms.multitask.adapt import AdaptConfig, adapt
+
+    config = AdaptConfig(
+        model=args.model, task=args.task, output_dir=args.output_dir, shots=args.shots,
+        steps=args.steps, data=args.data, family=args.family, name=args.name,
+        task_options=options, learner=args.learner, rounds=args.rounds, beta=args.beta,
+        optimizer=args.optimizer, learning_rate=args.learning_rate,
+        batch_size=args.batch_size, seed=args.seed, eval_split=args.eval_split,
+        max_eval_examples=args.max_eval_examples,
+    )  # fmt: skip
+    metrics = adapt(config)
+    added = ", ".join(config.added_tokens) or "none"
+    print(f"\nadapted {args.model} to {args.task} on {args.shots} demonstrations "
+          f"({int(metrics['train_steps'])} steps; tokens added: {added}), saved in "
+          f"{args.output_dir}:")  # fmt: skip
     for key, value in metrics.items():
         print(f"  {key:<24} {value:.4f}")
     return 0

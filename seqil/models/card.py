@@ -23,6 +23,12 @@ ALGORITHM_LINES = {
     "gnmt_mixed": "GNMT's mixed objective, α O_ml + O_rl (Wu et al. 2016)",
     "mixer": "MIXER (Ranzato et al. 2016)",
     "bc_rl": "RL steps interleaved with behaviour-cloning steps",
+    "joint": "joint multitask imitation: one policy over a task family (a task prefix on "
+    "every source, each row scored by its own task's mask and oracle)",
+    "maml": "MAML (Finn et al. 2017): the outer gradient through the inner SGD steps",
+    "fomaml": "first-order MAML: the query gradient at the adapted weights",
+    "reptile": "Reptile (Nichol et al. 2018): θ ← θ + ε(θ̃ − θ)",
+    "adapt": "few-shot adaptation of a trained run on k demonstrations of a task",
     "knn": "k-nearest-neighbour lazy learner: majority vote of the expert actions of the k "
     "nearest stored expert states",
     "lwl": "locally weighted learning: a kernel-weighted vote of the nearest expert states' "
