@@ -50,6 +50,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default="--vocab-size 32000 --min-frequency 2 --max-eval-examples 100",
         help="more `seqil train` options for every run",
     )
+    parser.add_argument(
+        "--joint-label", default="joint",
+        help="the joint row's name (its cells' folder): a control row beside the first",
+    )  # fmt: skip
+    parser.add_argument(
+        "--joint-options", default="", help="more `seqil train` options for the joint row"
+    )
     parser.add_argument("--report-only", action="store_true", help="report finished cells")
     parser.add_argument("--export", default=None, help="copy report and per-cell scores here")
     return parser.parse_args(argv)
@@ -74,8 +81,9 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
         )  # JSON is YAML
     for seed in range(args.seeds):
         cells.append({
-            "name": f"joint/seed{seed}", "kind": "joint", "seed": seed,
+            "name": f"{args.joint_label}/seed{seed}", "kind": "joint", "seed": seed,
             "family": str(family.path), "steps": args.steps_per_task * len(family.members),
+            "options": args.joint_options.split(),
         })  # fmt: skip
         for member in family.members:
             cells.append({
@@ -99,7 +107,7 @@ def run_cell(cell: dict[str, Any], args: argparse.Namespace) -> str:
         *seqil, "train", "--algo", "joint", "--config", RECIPE, "--family", cell["family"],
         "--max-steps", str(cell["steps"]), "--seed", str(cell["seed"]),
         "--output-dir", str(folder / "run"), "--overwrite-output-dir",
-        *args.train_options.split(),
+        *args.train_options.split(), *cell.get("options", []),
     ]  # fmt: skip
     evaluate = [
         *seqil, "evaluate", "--model", str(folder / "run"), "--split", "test",
@@ -311,11 +319,14 @@ def main(argv: list[str] | None = None) -> int:
             for future in tqdm(futures, desc="cells"):
                 tqdm.write(future.result())
     report = build_report(args, cells)
+    report["joint_label"], report["joint_options"] = args.joint_label, args.joint_options
     out = Path(args.output_dir)
-    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
-    (out / "report.md").write_text(to_markdown(report), encoding="utf-8")
+    suffix = "" if args.joint_label == "joint" else f"_{args.joint_label}"
+    (out / f"report{suffix}.json").write_text(json.dumps(report, indent=2) + "\n",
+                                              encoding="utf-8")  # fmt: skip
+    (out / f"report{suffix}.md").write_text(to_markdown(report), encoding="utf-8")
     if report["tasks"]:
-        plot(report, out / "joint_vs_single.png")
+        plot(report, out / f"joint_vs_single{suffix}.png")
     print(to_markdown(report))
     if args.export:
         export(args, cells, Path(args.export))
@@ -331,7 +342,8 @@ def export(args: argparse.Namespace, cells: list[dict[str, Any]], target: Path) 
     no weights) under ``target``."""
     out = Path(args.output_dir)
     target.mkdir(parents=True, exist_ok=True)
-    for name in ("report.json", "report.md", "joint_vs_single.png"):
+    suffix = "" if args.joint_label == "joint" else f"_{args.joint_label}"
+    for name in (f"report{suffix}.json", f"report{suffix}.md", f"joint_vs_single{suffix}.png"):
         if (out / name).is_file():
             shutil.copy2(out / name, target / name)
     shutil.copytree(out / "families", target / "families", dirs_exist_ok=True)

@@ -27,6 +27,7 @@ from seqil.algorithms.multitask.meta import (
     inner_adapt,
     maml_gradient,
     named_params,
+    second_order_context,
     support_batches,
     train_meta,
 )
@@ -51,10 +52,11 @@ def outer_step(prepared: Prepared, config: MetaConfig, episodes: Episodes, step:
     for i, task in enumerate(tasks):
         support, query = episodes.split(task)
         batches = support_batches(prepared, config, episodes, support, seed=step * 1000 + i)
-        adapted = inner_adapt(params, loss_fn, batches, config.inner_lr, second_order=True)
-        query_loss = loss_fn(adapted, episodes.batch(query, next(model.parameters()).device))
-        for name, grad in maml_gradient(params, adapted, query_loss).items():
-            total[name] += grad / len(tasks)
+        with second_order_context():
+            adapted = inner_adapt(params, loss_fn, batches, config.inner_lr, second_order=True)
+            query_loss = loss_fn(adapted, episodes.batch(query, next(model.parameters()).device))
+            for name, grad in maml_gradient(params, adapted, query_loss).items():
+                total[name] += grad / len(tasks)
         losses.append(float(query_loss))
     optimizer.zero_grad(set_to_none=True)
     for name, p in params.items():

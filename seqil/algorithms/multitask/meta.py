@@ -194,6 +194,15 @@ def first_order_gradient(adapted: Params, query_loss: torch.Tensor) -> dict[str,
             for n, g in zip(names, grads, strict=True)}  # fmt: skip
 
 
+def second_order_context() -> Any:
+    """Attention kernels that can be differentiated twice: PyTorch's fused CPU / flash
+    scaled-dot-product attention has no double backward, so MAML's inner loop runs on the
+    plain ("math") kernel, which computes the same attention."""
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    return sdpa_kernel(SDPBackend.MATH)
+
+
 @torch.no_grad()
 def reptile_update(model: torch.nn.Module, adapted: Sequence[Params], epsilon: float) -> None:
     """θ ← θ + ε · mean_i(θ'_i − θ), in place on ``model``'s parameters."""
@@ -219,8 +228,10 @@ def bc_loss(model: torch.nn.Module) -> LossFn:
                 labels=labels.clamp(min=0)
             )
         logits = functional_call(model, params, args=(), kwargs=inputs).logits
+        if logits.dtype in (torch.float16, torch.bfloat16):
+            logits = logits.float()  # a half-precision softmax loses the loss's small terms
         return torch.nn.functional.cross_entropy(
-            logits.float().reshape(-1, logits.shape[-1]),
+            logits.reshape(-1, logits.shape[-1]),
             labels.reshape(-1),
             ignore_index=IGNORE_INDEX,
         )

@@ -14,24 +14,11 @@ from seqil.algorithms.config import parse_config
 from seqil.cli.main import main
 from seqil.errors import SeqilError
 
-REPO = Path(__file__).resolve().parents[3]
-SMOKE = str(REPO / "tasks" / "multitask" / "families" / "smoke.yaml")
-NAMES = ["ner_person", "ner_location", "descramble_pydoc"]
-COMMON = ["--family", SMOKE, "--max-eval-examples", "12", "--d-model", "32",
-          "--per-device-train-batch-size", "8", "--report-to", "none"]  # fmt: skip
+from .conftest import COMMON, NAMES, SMOKE
 
 
-@pytest.fixture(scope="module")
-def bc_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("joint") / "bc"
-    code = main(["train", "--algo", "joint", *COMMON, "--max-steps", "12",
-                 "--task-batching", "mixed", "--seed", "0", "--output-dir", str(out)])  # fmt: skip
-    assert code == 0
-    return out
-
-
-def test_joint_bc_trains_and_reports_every_task(bc_run: Path) -> None:
-    metrics = json.loads((bc_run / "metrics.json").read_text(encoding="utf-8"))
+def test_joint_bc_trains_and_reports_every_task(smoke_run: Path) -> None:
+    metrics = json.loads((smoke_run / "metrics.json").read_text(encoding="utf-8"))
     for name in NAMES:
         assert metrics[f"{name}/examples"] == 12
         assert 0.0 <= metrics[f"{name}/tf_error"] <= 1.0
@@ -41,15 +28,15 @@ def test_joint_bc_trains_and_reports_every_task(bc_run: Path) -> None:
          + metrics["descramble_pydoc/token_kendall_tau"]) / 3
     )  # fmt: skip
     assert metrics["train_steps"] == 12
-    records = [json.loads(line) for line in (bc_run / "predictions.jsonl").open()]
+    records = [json.loads(line) for line in (smoke_run / "predictions.jsonl").open()]
     assert [r["task"] for r in records] == [n for n in NAMES for _ in range(12)]
-    config = json.loads((bc_run / "config.seqil.json").read_text(encoding="utf-8"))
+    config = json.loads((smoke_run / "config.seqil.json").read_text(encoding="utf-8"))
     assert config["task"] == "multitask" and json.loads(config["task_options"])["family"] == SMOKE
 
 
-def test_seqil_evaluate_writes_one_report_per_task_and_a_summary(bc_run: Path, tmp_path: Path):
+def test_seqil_evaluate_writes_one_report_per_task_and_a_summary(smoke_run: Path, tmp_path: Path):
     out = tmp_path / "eval"
-    assert main(["evaluate", "--model", str(bc_run), "--split", "test", "--max-examples", "7",
+    assert main(["evaluate", "--model", str(smoke_run), "--split", "test", "--max-examples", "7",
                  "--output", str(out)]) == 0  # fmt: skip
     family = json.loads((out / "report.json").read_text(encoding="utf-8"))
     assert family["format"] == "seqil.family_report" and set(family["tasks"]) == set(NAMES)
