@@ -151,8 +151,8 @@ def test_maml_gradient_matches_finite_differences_on_a_tiny_t5() -> None:
     from seqil.models import build_default_model
 
     torch.manual_seed(0)
-    model = build_default_model(12, d_model=8, d_ff=8, num_layers=1, num_heads=2, d_kv=4,
-                                dropout_rate=0.0, feed_forward_proj="gated-gelu").double()  # fmt: skip
+    tiny = dict(d_model=8, d_ff=8, num_layers=1, num_heads=2, d_kv=4, dropout_rate=0.0)
+    model = build_default_model(12, feed_forward_proj="gated-gelu", **tiny).double()
     loss = bc_loss(model)
 
     def batch(seed):
