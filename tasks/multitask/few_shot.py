@@ -1,0 +1,304 @@
+"""Few-shot curves: held-out tasks adapted from k demonstrations, per initialisation.
+
+For every seed, six initialisations are built on the meta-training family
+(``families/meta_train.yaml``) at an equal budget of gradient passes P:
+
+- ``maml``, ``fomaml``, ``reptile``: meta-trained (``configs/<algo>.yaml``; outer steps =
+  P / (meta_batch × passes per task));
+- ``joint``: joint BC over the family, P steps;
+- ``single``: BC on one related task alone, P steps (``wikiann_all`` for the tagging
+  targets, ``descramble_pos`` for descrambling);
+- ``scratch``: the joint run's tokenizer with freshly initialised weights (no training).
+
+Each is adapted by ``seqil adapt`` to every held-out task of ``families/meta_test.yaml``
+from k ∈ {1, 5, 20, 100} demonstrations (the same k demonstrations for every
+initialisation of a seed), with the same adaptation for all (``--adapt-steps`` Adam steps,
+``--adapt-lr``), and scored on the task's test split. The report gives mean and 95 % t
+interval over seeds per (target, initialisation, k) and plots the curves.
+
+    python tasks/multitask/few_shot.py --seeds 5                 # run (resumable), report
+    python tasks/multitask/few_shot.py --report-only
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+META_TRAIN = "tasks/multitask/families/meta_train.yaml"
+META_TEST = "tasks/multitask/families/meta_test.yaml"
+METHODS = ("maml", "fomaml", "reptile", "joint", "single", "scratch")
+SINGLE_SOURCE = {"ner": "wikiann_all", "descramble": "descramble_pos"}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--output-dir", default="runs/multitask-fewshot")
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--shots", default="1,5,20,100")
+    parser.add_argument("--passes", type=int, default=1200, help="P: gradient passes per init")
+    parser.add_argument("--adapt-steps", type=int, default=20)
+    parser.add_argument("--adapt-lr", type=float, default=1e-3)
+    parser.add_argument("--max-test-examples", type=int, default=200)
+    parser.add_argument("--jobs", type=int, default=2, help="base runs at a time")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--train-options", default="--vocab-size 32000 --min-frequency 2 --max-eval-examples 50"
+    )
+    parser.add_argument("--report-only", action="store_true")
+    parser.add_argument("--export", default=None, help="copy report, figure and scores here")
+    return parser.parse_args(argv)
+
+
+# ---------------------------------------------------------------------------- base runs
+
+
+def base_commands(args: argparse.Namespace, seed: int, out: Path) -> dict[str, list[str]]:
+    """The ``seqil train`` command of every trained initialisation of ``seed``."""
+    import yaml
+
+    seqil = [sys.executable, "-m", "seqil.cli.main", "train"]
+    common = ["--seed", str(seed), *args.train_options.split()]
+    commands = {}
+    for algo in ("maml", "fomaml", "reptile"):
+        recipe = yaml.safe_load(Path(f"tasks/multitask/configs/{algo}.yaml").read_text())
+        per_task = recipe["inner_steps"] + (0 if algo == "reptile" else 1)
+        outer = max(1, args.passes // (recipe["meta_batch"] * per_task))
+        recipe_file = f"tasks/multitask/configs/{algo}.yaml"
+        commands[algo] = [*seqil, "--algo", algo, "--config", recipe_file,
+                          "--max-steps", str(outer), *common]  # fmt: skip
+    joint = "tasks/multitask/configs/joint.yaml"
+    steps = ["--max-steps", str(args.passes)]
+    commands["joint"] = [*seqil, "--algo", "joint", "--config", joint, "--family", META_TRAIN,
+                         *steps, *common]  # fmt: skip
+    for kind, name in SINGLE_SOURCE.items():
+        family = str(out / "families" / f"{name}.yaml")
+        commands[f"single_{kind}"] = [*seqil, "--algo", "joint", "--config", joint,
+                                      "--family", family, *steps, *common]  # fmt: skip
+    return commands
+
+
+def run_base(name: str, command: list[str], folder: Path, threads: int) -> str:
+    if (folder / "metrics.json").is_file():
+        return f"{folder}: done before"
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "TOKENIZERS_PARALLELISM": "false"}
+    command = [*command, "--output-dir", str(folder), "--overwrite-output-dir"]
+    with (folder.parent / f"{folder.name}.log").open("w", encoding="utf-8") as log:
+        log.write("$ " + " ".join(command) + "\n")
+        log.flush()
+        code = subprocess.call(command, stdout=log, stderr=subprocess.STDOUT, env=env)
+    return f"{folder}: {'finished' if code == 0 else f'FAILED ({code})'}"
+
+
+def make_scratch(joint: Path, folder: Path, seed: int) -> None:
+    """The joint run with its weights re-initialised (same tokenizer and config)."""
+    import shutil
+
+    import torch
+    from transformers import T5ForConditionalGeneration
+
+    if (folder / "metrics.json").is_file():
+        return
+    shutil.copytree(joint, folder, dirs_exist_ok=True,
+                    ignore=shutil.ignore_patterns("rounds", "predictions.jsonl"))  # fmt: skip
+    config = T5ForConditionalGeneration.from_pretrained(str(joint)).config
+    torch.manual_seed(seed)
+    T5ForConditionalGeneration(config).save_pretrained(str(folder))
+    (folder / "metrics.json").write_text(json.dumps({"total_steps": 0.0}) + "\n")
+
+
+# ---------------------------------------------------------------------------- adaptation
+
+
+def adapt_cell(args: argparse.Namespace, base: Path, target: str, shots: int, seed: int,
+               folder: Path) -> dict[str, Any]:  # fmt: skip
+    from seqil.algorithms.multitask.adapt import AdaptConfig, adapt
+
+    scores = folder / "metrics.json"
+    if scores.is_file():
+        return json.loads(scores.read_text(encoding="utf-8"))
+    config = AdaptConfig(
+        model=str(base), task=target, family=META_TEST, output_dir=str(folder), shots=shots,
+        steps=args.adapt_steps, learning_rate=args.adapt_lr, seed=seed, eval_split="test",
+        max_eval_examples=args.max_test_examples,
+    )  # fmt: skip
+    return adapt(config)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from datasets.utils.logging import disable_progress_bar
+    from tqdm.auto import tqdm
+
+    from seqil.tasks.family import load_family
+
+    disable_progress_bar()
+    args = parse_args(argv)
+    out = Path(args.output_dir)
+    (out / "families").mkdir(parents=True, exist_ok=True)
+    train_family = load_family(META_TRAIN)
+    for name in SINGLE_SOURCE.values():
+        member = train_family.member(name)
+        spec = {"name": name, "tasks": [member.as_dict()]}
+        (out / "families" / f"{name}.yaml").write_text(json.dumps(spec, indent=2) + "\n")
+    targets = load_family(META_TEST).members
+    shots = [int(k) for k in args.shots.split(",")]
+    if not args.report_only:
+        jobs = []
+        for seed in range(args.seeds):
+            for name, command in base_commands(args, seed, out).items():
+                jobs.append((name, command, out / f"seed{seed}" / name))
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            futures = [pool.submit(run_base, n, c, f, args.threads) for n, c, f in jobs]
+            for future in tqdm(futures, desc="initialisations"):
+                tqdm.write(future.result())
+        import torch
+
+        torch.set_num_threads(args.jobs)
+        cells = [(seed, method, target, k) for seed in range(args.seeds) for method in METHODS
+                 for target in targets for k in shots]  # fmt: skip
+        for seed, method, target, k in tqdm(cells, desc="adaptations"):
+            root = out / f"seed{seed}"
+            if method == "scratch":
+                make_scratch(root / "joint", root / "scratch", seed)
+            base = root / (f"single_{target.task}" if method == "single" else method)
+            if not (base / "metrics.json").is_file():
+                continue
+            adapt_cell(
+                args, base, target.name, k, seed, root / "adapt" / method / f"{target.name}-k{k}"
+            )
+    report = build_report(args, targets, shots)
+    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    (out / "report.md").write_text(to_markdown(report), encoding="utf-8")
+    plot(report, out / "few_shot.png")
+    print(to_markdown(report))
+    if args.export:
+        export(out, Path(args.export))
+    return 0
+
+
+# ---------------------------------------------------------------------------- report
+
+
+def _t_interval(values: list[float]) -> list[float]:
+    import numpy as np
+    from scipy import stats
+
+    values = np.asarray(values, dtype=float)
+    mean = float(values.mean())
+    if len(values) < 2:
+        return [mean, float("nan"), float("nan")]
+    half = float(stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / np.sqrt(len(values)))
+    return [mean, mean - half, mean + half]
+
+
+def build_report(args: argparse.Namespace, targets: Any, shots: list[int]) -> dict[str, Any]:
+    out = Path(args.output_dir)
+    rows = []
+    for target in targets:
+        for method in METHODS:
+            for k in shots:
+                values = []
+                for seed in range(args.seeds):
+                    path = (
+                        out
+                        / f"seed{seed}"
+                        / "adapt"
+                        / method
+                        / f"{target.name}-k{k}"
+                        / "metrics.json"
+                    )
+                    if path.is_file():
+                        metrics = json.loads(path.read_text(encoding="utf-8"))
+                        values.append(metrics[f"{target.name}/{target.metric}"])
+                if values:
+                    rows.append({"target": target.name, "metric": target.metric,
+                                 "method": method, "shots": k, "seeds": len(values),
+                                 "score": _t_interval(values), "values": values})  # fmt: skip
+    return {"passes": args.passes, "adapt_steps": args.adapt_steps, "adapt_lr": args.adapt_lr,
+            "max_test_examples": args.max_test_examples, "rows": rows}  # fmt: skip
+
+
+def to_markdown(report: dict[str, Any]) -> str:
+    lines = []
+    targets = sorted(
+        {r["target"] for r in report["rows"]}, key=[r["target"] for r in report["rows"]].index
+    )
+    for target in targets:
+        rows = [r for r in report["rows"] if r["target"] == target]
+        shots = sorted({r["shots"] for r in rows})
+        lines += [f"**{target}** ({rows[0]['metric']}, test; mean [95 % t CI], seeds)", "",
+                  "| init | " + " | ".join(f"k = {k}" for k in shots) + " |",
+                  "|---|" + "---|" * len(shots)]  # fmt: skip
+        for method in METHODS:
+            cells = []
+            for k in shots:
+                hit = [r for r in rows if r["method"] == method and r["shots"] == k]
+                if hit:
+                    mean, low, high = hit[0]["score"]
+                    cells.append(f"{mean:.3f} [{low:.3f}, {high:.3f}] ({hit[0]['seeds']})")
+                else:
+                    cells.append("–")
+            lines.append(f"| {method} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot(report: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    targets = sorted(
+        {r["target"] for r in report["rows"]}, key=[r["target"] for r in report["rows"]].index
+    )
+    if not targets:
+        return
+    fig, axes = plt.subplots(1, len(targets), figsize=(4.2 * len(targets), 3.4), squeeze=False)
+    for ax, target in zip(axes[0], targets, strict=True):
+        rows = [r for r in report["rows"] if r["target"] == target]
+        for method in METHODS:
+            mine = sorted((r for r in rows if r["method"] == method), key=lambda r: r["shots"])
+            if not mine:
+                continue
+            ks = [r["shots"] for r in mine]
+            ax.plot(ks, [r["score"][0] for r in mine], marker="o", label=method)
+            ax.fill_between(ks, [r["score"][1] for r in mine], [r["score"][2] for r in mine],
+                            alpha=0.15)  # fmt: skip
+        ax.set_xscale("log")
+        ax.set_xlabel("demonstrations k")
+        ax.set_title(f"{target} ({rows[0]['metric']})")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def export(out: Path, target: Path) -> None:
+    """Report, figure and every adaptation's and initialisation's metrics (no weights)."""
+    import shutil
+
+    target.mkdir(parents=True, exist_ok=True)
+    for name in ("report.json", "report.md", "few_shot.png"):
+        if (out / name).is_file():
+            shutil.copy2(out / name, target / name)
+    for metrics in out.glob("seed*/**/metrics.json"):
+        relative = metrics.relative_to(out)
+        if "rounds" in relative.parts:
+            continue
+        (target / relative.parent).mkdir(parents=True, exist_ok=True)
+        shutil.copy2(metrics, target / relative)
+        config = metrics.parent / "config.seqil.json"
+        if config.is_file():
+            shutil.copy2(config, target / relative.parent / "config.seqil.json")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
