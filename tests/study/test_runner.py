@@ -147,16 +147,17 @@ def fake_runner(monkeypatch, fail: set[str] = frozenset()):
         with lock:
             events.append(("start", cell.name))
         cell.directory.mkdir(parents=True, exist_ok=True)
-        if cell.name in fail:
-            (cell.directory / "cell.log").write_text("Traceback\nboom\n", encoding="utf-8")
-            code = 1
-        else:
-            score = {"metric": "m", "score": 0.5, "settings": cell.settings()}
-            (cell.directory / SCORE_FILE).write_text(json.dumps(score), encoding="utf-8")
-            code = 0
+        # "end" is recorded before the score file is written: the file is what marks a
+        # cell finished (a waiting cell may start the moment it exists), so recording after
+        # it let a dependent cell's "start" land before its init's "end" (a flaky order).
         with lock:
             events.append(("end", cell.name))
-        return code, 0.0
+        if cell.name in fail:
+            (cell.directory / "cell.log").write_text("Traceback\nboom\n", encoding="utf-8")
+            return 1, 0.0
+        score = {"metric": "m", "score": 0.5, "settings": cell.settings()}
+        (cell.directory / SCORE_FILE).write_text(json.dumps(score), encoding="utf-8")
+        return 0, 0.0
 
     monkeypatch.setattr(runner, "_run_one", run_one)
     return events
