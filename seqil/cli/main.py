@@ -141,7 +141,9 @@ def _build_parser() -> argparse.ArgumentParser:
         "through each task's gymnasium environment on its embedded default data, and print "
         "the task metrics each reaches.",
     )
-    rollout.add_argument("--tasks", default=",".join(tasks), help="comma-separated task names")
+    # The multitask task has no data of its own (its family file names each task's).
+    single = [t for t in tasks if t != "multitask"]
+    rollout.add_argument("--tasks", default=",".join(single), help="comma-separated task names")
     rollout.add_argument("--episodes", type=int, default=100, help="episodes per task, policy")
     rollout.add_argument("--split", default="validation", help="split to draw episodes from")
     rollout.add_argument("--seed", type=int, default=0, help="random seed")
@@ -237,19 +239,25 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_adapt(args: argparse.Namespace) -> int:
+def _task_options(text: str | None) -> dict | None:
+    """``--task-options``: a JSON object, or None when not given."""
     import json
 
     from seqil.errors import SeqilError
 
-    options = {}
-    if args.task_options:
-        try:
-            options = json.loads(args.task_options)
-        except json.JSONDecodeError as error:
-            raise SeqilError(f"--task-options: not valid JSON ({error})") from None
-        if not isinstance(options, dict):
-            raise SeqilError("--task-options: expected a JSON object")
+    if not text:
+        return None
+    try:
+        options = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise SeqilError(f"--task-options: not valid JSON ({error})") from None
+    if not isinstance(options, dict):
+        raise SeqilError("--task-options: expected a JSON object")
+    return options
+
+
+def _cmd_adapt(args: argparse.Namespace) -> int:
+    options = _task_options(args.task_options) or {}
     if args.threads:
         import torch
 
@@ -324,21 +332,12 @@ def _parse_beams(text: str) -> list[int]:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    import json
-
     from seqil.errors import SeqilError
 
     if args.data and args.dataset:
         raise SeqilError("give --data (a local path) or --dataset (a hub name), not both")
     beams = _parse_beams(args.beams)
-    options = None
-    if args.task_options:
-        try:
-            options = json.loads(args.task_options)
-        except json.JSONDecodeError as error:
-            raise SeqilError(f"--task-options: not valid JSON ({error})") from None
-        if not isinstance(options, dict):
-            raise SeqilError("--task-options: expected a JSON object")
+    options = _task_options(args.task_options)
     if args.threads:
         import torch
 

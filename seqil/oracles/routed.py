@@ -1,4 +1,4 @@
-"""One expert for a task family: every row labelled by its own task's oracle (design §3.3).
+"""One expert for a task family: every row labelled by its own task's oracle (§4.15).
 
 A multitask policy sees batches whose rows may come from different tasks (per-example
 routing), each with its own loss: Hamming for a tagging task, Kendall-τ for descrambling.

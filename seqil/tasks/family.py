@@ -1,4 +1,4 @@
-"""A task family: several tasks served by one policy (the survey seed; design §3.3).
+"""A task family: several tasks served by one policy (the survey seed; docs/design.md §4.15).
 
 A family file (YAML) lists the tasks::
 

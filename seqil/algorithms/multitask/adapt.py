@@ -1,5 +1,5 @@
 """Few-shot adaptation: any run (meta-trained, joint or plain) fine-tuned on k
-demonstrations of a task (``seqil adapt``; docs/design.md §3.3).
+demonstrations of a task (``seqil adapt``; docs/design.md §4.15).
 
 The target is a seqil task with its data and options, or a task of a family file
 (``--family F --task NAME``). A run trained on a family adapts to a family task (its source
@@ -147,8 +147,8 @@ def adapt(config: AdaptConfig) -> dict[str, Any]:
     from seqil.algorithms.multitask.meta import bc_loss, named_params
     from seqil.algorithms.setup import Prepared
     from seqil.algorithms.trainer import evaluate_policy
-    from seqil.evaluation import load_policy
-    from seqil.runs import read_run_config, save_run
+    from seqil.models import load_model, load_tokenizer
+    from seqil.runs import TOKENIZER_DIR, read_run_config, save_run
 
     if not Path(config.model).is_dir():
         raise SeqilError(f"no such run folder: {config.model}")
@@ -163,7 +163,9 @@ def adapt(config: AdaptConfig) -> dict[str, Any]:
     eval_raw = task.load(source, split=config.eval_split)
     if config.max_eval_examples is not None:
         eval_raw = task.head(eval_raw, config.max_eval_examples)
-    model, tokenizer = load_policy(config.model)
+    tokenizer_dir = Path(config.model) / TOKENIZER_DIR
+    tokenizer = load_tokenizer(str(tokenizer_dir if tokenizer_dir.is_dir() else config.model))
+    model = load_model(config.model)
     config.added_tokens = add_task_tokens(task, tokenizer, model)
     problem = task.tokenizer_problem(tokenizer)
     if problem:

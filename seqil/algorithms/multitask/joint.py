@@ -1,4 +1,4 @@
-"""Joint multitask imitation: one policy for every task of a family (docs/design.md §3.3).
+"""Joint multitask imitation: one policy for every task of a family (docs/design.md §4.15).
 
 The family (``--family tasks/multitask/configs/<family>.yaml``, ``seqil.tasks.family``)
 becomes one MDP: every source starts with its task's token, every row is scored by its own
@@ -19,7 +19,6 @@ folder is an ordinary run: ``seqil evaluate`` reports every task of it and a sum
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,8 +26,8 @@ from seqil.algorithms.data import TASK_BATCHINGS
 from seqil.algorithms.imitation.bc import train as train_bc
 from seqil.algorithms.imitation.dagger import DAggerConfig
 from seqil.algorithms.imitation.dagger import train as train_dagger
+from seqil.algorithms.multitask.common import set_family_task
 from seqil.errors import SeqilError
-from seqil.tasks.family import FAMILY_TASK
 
 LEARNERS = ("bc", "dagger")
 SAMPLINGS = ("proportional", "temperature")
@@ -76,36 +75,8 @@ class JointConfig(DAggerConfig):
             )
         if not self.sampling_temperature > 0:
             raise SeqilError(f"sampling_temperature must be > 0, got {self.sampling_temperature}")
-        options = self._family_options()
-        if self.data or self.dataset:
-            raise SeqilError(
-                "joint trains on the data its family file names: give --family, not --data / "
-                "--dataset"
-            )
-        self.task = FAMILY_TASK
-        self.task_options = json.dumps(options)
+        set_family_task(self, "tasks/multitask/families/wikiann_descramble.yaml")
         super().__post_init__()
-
-    def _family_options(self) -> dict[str, Any]:
-        """``task_options`` with ``family`` set: from ``--family``, or already there (a saved
-        run's config, read back)."""
-        options: Any = self.task_options or {}
-        if isinstance(options, str):
-            try:
-                options = json.loads(options)
-            except json.JSONDecodeError as error:
-                raise SeqilError(f"task_options: not valid JSON ({error})") from None
-        if not isinstance(options, dict):
-            raise SeqilError("task_options: expected a JSON object")
-        options = dict(options)
-        if self.family is not None:
-            options["family"] = self.family
-        if options.get("family") is None:
-            raise SeqilError(
-                "joint needs --family: a family file such as "
-                "tasks/multitask/configs/wikiann_descramble.yaml"
-            )
-        return options
 
 
 def train(config: JointConfig) -> dict[str, Any]:

@@ -1,6 +1,6 @@
 """Meta-imitation over a task family: what MAML, first-order MAML and Reptile share.
 
-One-shot imitation by meta-learning (Finn et al. 2017; docs/design.md §3.3): learn an
+One-shot imitation by meta-learning (Finn et al. 2017; docs/design.md §4.15): learn an
 initialisation θ from which a few gradient steps on k demonstrations of a new task give a
 good policy. Every outer step draws a meta-batch of tasks from the family (by the family's
 task probabilities), and for each task a support set and a disjoint query set of its
@@ -30,7 +30,6 @@ the count a comparison at equal steps uses.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -40,10 +39,11 @@ import torch
 
 from seqil.algorithms.config import ImitationConfig
 from seqil.algorithms.data import Collator
+from seqil.algorithms.multitask.common import set_family_task
 from seqil.algorithms.setup import Prepared
 from seqil.errors import SeqilError
 from seqil.mdp.batching import IGNORE_INDEX
-from seqil.tasks.family import FAMILY_TASK, task_probabilities
+from seqil.tasks.family import task_probabilities
 
 Params = dict[str, torch.Tensor]
 LossFn = Callable[[Params, Mapping[str, torch.Tensor]], torch.Tensor]
@@ -112,27 +112,7 @@ class MetaConfig(ImitationConfig):
             raise SeqilError(f"sampling_temperature must be > 0, got {self.sampling_temperature}")
         if self.max_steps is None or self.max_steps < 1:
             raise SeqilError(f"max_steps (outer steps) must be >= 1, got {self.max_steps}")
-        if self.data or self.dataset:
-            raise SeqilError(
-                "a meta-learner trains on the data its family file names: give --family, "
-                "not --data / --dataset"
-            )
-        options: Any = self.task_options or {}
-        if isinstance(options, str):
-            try:
-                options = json.loads(options)
-            except json.JSONDecodeError as error:
-                raise SeqilError(f"task_options: not valid JSON ({error})") from None
-        options = dict(options)
-        if self.family is not None:
-            options["family"] = self.family
-        if options.get("family") is None:
-            raise SeqilError(
-                f"{self.algo or 'a meta-learner'} needs --family: a family file such as "
-                "tasks/multitask/families/meta_train.yaml"
-            )
-        self.task = FAMILY_TASK
-        self.task_options = json.dumps(options)
+        set_family_task(self, "tasks/multitask/families/meta_train.yaml")
         super().__post_init__()
 
 
@@ -309,6 +289,58 @@ def support_batches(
 
 
 # ---------------------------------------------------------------------------- the loop
+
+
+def gradient_outer_step(
+    prepared: Prepared, config: MetaConfig, episodes: Episodes, step: int, *, second_order: bool
+) -> float:
+    """One MAML (``second_order``) or first-order MAML step: each task's query-loss
+    gradient — through the inner loop, or at the adapted weights — averaged over the
+    meta-batch, then one step of the outer Adam. Returns the mean query loss."""
+    model = prepared.model
+    optimizer = outer_optimizer(model, config)
+    loss_fn = bc_loss(model)
+    params = named_params(model)
+    device = next(model.parameters()).device
+    total = {name: torch.zeros_like(p) for name, p in params.items()}
+    tasks = episodes.tasks()
+    losses = []
+    for i, task in enumerate(tasks):
+        support, query = episodes.split(task)
+        batches = support_batches(prepared, config, episodes, support, seed=step * 1000 + i)
+        if second_order:
+            with second_order_context():
+                adapted = inner_adapt(params, loss_fn, batches, config.inner_lr,
+                                      second_order=True)  # fmt: skip
+                query_loss = loss_fn(adapted, episodes.batch(query, device))
+                grads = maml_gradient(params, adapted, query_loss)
+        else:
+            start = {n: p.detach().clone().requires_grad_(True) for n, p in params.items()}
+            adapted = inner_adapt(start, loss_fn, batches, config.inner_lr, second_order=False)
+            query_loss = loss_fn(adapted, episodes.batch(query, device))
+            grads = first_order_gradient(adapted, query_loss)
+        for name, grad in grads.items():
+            total[name] += grad / len(tasks)
+        losses.append(float(query_loss.detach()))
+    optimizer.zero_grad(set_to_none=True)
+    for name, p in params.items():
+        p.grad = total[name]
+    optimizer.step()
+    return sum(losses) / len(losses)
+
+
+def outer_optimizer(model: torch.nn.Module, config: MetaConfig) -> torch.optim.Optimizer:
+    """The outer Adam, built once per model and kept on it (its moments carry over)."""
+    optimizer = getattr(model, "_seqil_meta_optimizer", None)
+    if optimizer is None:
+        optimizer = torch.optim.Adam(
+            [p for p in model.parameters() if p.requires_grad],
+            lr=config.learning_rate,
+            betas=(config.adam_beta1, config.adam_beta2),
+            eps=config.adam_epsilon,
+        )
+        model._seqil_meta_optimizer = optimizer
+    return optimizer
 
 
 OuterStep = Callable[[Prepared, MetaConfig, Episodes, int], float]

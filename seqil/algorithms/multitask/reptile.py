@@ -1,5 +1,5 @@
 """Reptile (Nichol, Achiam and Schulman 2018, Algorithm 2, batched): move θ towards each
-task's adapted weights (docs/design.md §3.3).
+task's adapted weights (docs/design.md §4.15).
 
 For each task of the meta-batch, θ'_i = θ after ``inner_steps`` SGD steps on the task's
 support demonstrations; then θ ← θ + ε · mean_i(θ'_i − θ), ε = ``meta_step_size``. No query

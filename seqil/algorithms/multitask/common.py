@@ -1,0 +1,35 @@
+"""What every family learner's config does: point the task options at the family file."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from seqil.errors import SeqilError
+from seqil.tasks.family import FAMILY_TASK
+
+
+def set_family_task(config: Any, example: str) -> None:
+    """Set ``config.task`` to the multitask task and ``config.task_options`` (a JSON
+    string) to hold ``family`` — from ``config.family``, or already there (a saved run's
+    config read back). ``example`` names a family file for the error message."""
+    if config.data or config.dataset:
+        raise SeqilError(
+            f"{config.algo} trains on the data its family file names: give --family, not "
+            "--data / --dataset"
+        )
+    options: Any = config.task_options or {}
+    if isinstance(options, str):
+        try:
+            options = json.loads(options)
+        except json.JSONDecodeError as error:
+            raise SeqilError(f"task_options: not valid JSON ({error})") from None
+    if not isinstance(options, dict):
+        raise SeqilError("task_options: expected a JSON object")
+    options = dict(options)
+    if config.family is not None:
+        options["family"] = config.family
+    if options.get("family") is None:
+        raise SeqilError(f"{config.algo} needs --family: a family file such as {example}")
+    config.task = FAMILY_TASK
+    config.task_options = json.dumps(options)
