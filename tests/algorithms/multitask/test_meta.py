@@ -180,3 +180,26 @@ def test_maml_gradient_matches_finite_differences_on_a_tiny_t5() -> None:
     fo = first_order_gradient(first, loss(first, query))
     fo_flat = torch.cat([fo[n].reshape(-1) for n in params])
     assert float(fo_flat @ d) != pytest.approx(numeric, rel=2e-3)  # FOMAML would fail it
+
+
+@pytest.mark.parametrize(
+    ("algo", "inner", "passes"),
+    [("maml", "bc", 2 * 2 * 3), ("fomaml", "dagger", 2 * 2 * 3), ("reptile", "dagger", 2 * 2 * 2)],
+)
+def test_meta_learners_train_from_the_cli(algo: str, inner: str, passes: int, tmp_path) -> None:
+    """Two outer steps of two tasks, two inner steps: the run folder, its per-task dev
+    metrics and the gradient passes it counts."""
+    import json
+
+    from seqil.cli.main import main
+
+    from .conftest import SMOKE
+
+    out = tmp_path / algo
+    assert main(["train", "--algo", algo, "--family", SMOKE, "--max-steps", "2",
+                 "--meta-batch", "2", "--inner-steps", "2", "--support-size", "4",
+                 "--query-size", "4", "--inner-learner", inner, "--d-model", "32",
+                 "--max-eval-examples", "4", "--output-dir", str(out)]) == 0  # fmt: skip
+    metrics = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+    assert metrics["outer_steps"] == 2 and metrics["gradient_passes"] == passes
+    assert metrics["train_steps"] == passes and "descramble_pydoc/token_kendall_tau" in metrics
