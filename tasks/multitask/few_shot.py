@@ -45,7 +45,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--passes", type=int, default=1200, help="P: gradient passes per init")
     parser.add_argument("--adapt-steps", type=int, default=20)
     parser.add_argument("--adapt-lr", type=float, default=1e-3)
-    parser.add_argument("--max-test-examples", type=int, default=200)
+    parser.add_argument("--max-test-examples", type=int, default=200, help="per target")
+    parser.add_argument(
+        "--eval-split", default="test", help="the split scored (validation for calibrating)"
+    )
     parser.add_argument("--jobs", type=int, default=2, help="base runs at a time")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument(
@@ -126,7 +129,8 @@ def adapt_cell(args: argparse.Namespace, base: Path, target: str, shots: int, se
         return json.loads(scores.read_text(encoding="utf-8"))
     config = AdaptConfig(
         model=str(base), task=target, family=META_TEST, output_dir=str(folder), shots=shots,
-        steps=args.adapt_steps, learning_rate=args.adapt_lr, seed=seed, eval_split="test",
+        steps=args.adapt_steps, learning_rate=args.adapt_lr, seed=seed,
+        eval_split=args.eval_split,
         max_eval_examples=args.max_test_examples,
     )  # fmt: skip
     return adapt(config)
@@ -222,6 +226,7 @@ def build_report(args: argparse.Namespace, targets: Any, shots: list[int]) -> di
                                  "method": method, "shots": k, "seeds": len(values),
                                  "score": _t_interval(values), "values": values})  # fmt: skip
     return {"passes": args.passes, "adapt_steps": args.adapt_steps, "adapt_lr": args.adapt_lr,
+            "split": args.eval_split,
             "max_test_examples": args.max_test_examples, "rows": rows}  # fmt: skip
 
 
@@ -233,7 +238,8 @@ def to_markdown(report: dict[str, Any]) -> str:
     for target in targets:
         rows = [r for r in report["rows"] if r["target"] == target]
         shots = sorted({r["shots"] for r in rows})
-        lines += [f"**{target}** ({rows[0]['metric']}, test; mean [95 % t CI], seeds)", "",
+        lines += [f"**{target}** ({rows[0]['metric']}, {report.get('split', 'test')}; "
+                  "mean [95 % t CI], seeds)", "",
                   "| init | " + " | ".join(f"k = {k}" for k in shots) + " |",
                   "|---|" + "---|" * len(shots)]  # fmt: skip
         for method in METHODS:
