@@ -216,10 +216,9 @@ class ImitationConfig(Seq2SeqTrainingArguments):
             return parts if len(parts) > 1 else parts[0]
         return self.dataset
 
-    def task_kwargs(self) -> dict[str, Any]:
-        """The task options: ``task_options`` parsed, plus ``bag_constrained`` for descramble."""
-        from seqil.tasks import get_task
-
+    def parsed_task_options(self) -> dict[str, Any]:
+        """``task_options`` as a dict (a JSON string from the command line, a mapping from
+        YAML), unvalidated."""
         options: Any = self.task_options or {}
         if isinstance(options, str):
             try:
@@ -228,7 +227,13 @@ class ImitationConfig(Seq2SeqTrainingArguments):
                 raise SeqilError(f"task_options: not valid JSON ({error})") from None
         if not isinstance(options, dict):
             raise SeqilError("task_options: expected a JSON object of option names to values")
-        options = dict(options)
+        return dict(options)
+
+    def task_kwargs(self) -> dict[str, Any]:
+        """The task options: ``task_options`` parsed, plus ``bag_constrained`` for descramble."""
+        from seqil.tasks import get_task
+
+        options = self.parsed_task_options()
         if self.task == "descramble":
             options.setdefault("bag_constrained", self.bag_constrained)
         get_task(self.task, **options)  # unknown or invalid options fail here, clearly

@@ -192,7 +192,9 @@ def family_schedule(prepared: Prepared, dataset: Any, args: Any) -> tuple[Any, A
 
     task = prepared.task
     rows = task.row_tasks(dataset["input_ids"], prepared.tokenizer)
-    counts = [rows.count(i) for i in range(len(task.members))]
+    counts = [0] * len(task.members)
+    for index in rows:
+        counts[index] += 1
     sampling = getattr(args, "task_sampling", "proportional")
     temperature = (
         float(getattr(args, "sampling_temperature", 1.0)) if sampling == "temperature" else 1.0

@@ -584,7 +584,12 @@ class MultiTask(Task):
             raise SeqilError(f"input_ids must be [B, S], got shape {tuple(input_ids.shape)}")
         if input_ids.shape[0] == 0:
             return torch.zeros(0, dtype=torch.long, device=input_ids.device)
-        ids = torch.tensor(self.prefix_ids(tokenizer), device=input_ids.device)
+        tokenizer = self._tok(tokenizer)
+        # Built once per tokenizer and device: the mask asks at every decoding step.
+        ids = self._cached_row(
+            "family-prefix-ids", tokenizer, 0, input_ids.device,
+            lambda: torch.tensor(self.prefix_ids(tokenizer), dtype=torch.long),
+        )  # fmt: skip
         hits = input_ids[:, :1] == ids[None, :]
         missing = (~hits.any(dim=1)).nonzero().flatten()
         if missing.numel():
@@ -623,7 +628,10 @@ class MultiTask(Task):
         allowed = torch.zeros(input_ids.shape[0], vocab, dtype=torch.bool,
                               device=input_ids.device)  # fmt: skip
         for task, rows in self._parts(input_ids, tokenizer):
-            allowed[rows] = task.action_mask(input_ids[rows], prefix[rows], tokenizer, vocab)
+            # Routed already: the task's own mask on its rows, prefix stripped (the view's
+            # per-call check that every row is its own would repeat the routing each step).
+            allowed[rows] = task.inner.action_mask(input_ids[rows, 1:], prefix[rows], tokenizer,
+                                                   vocab)  # fmt: skip
         return allowed
 
     def action_candidates(self, input_ids, tokenizer=None):  # type: ignore[override]
@@ -635,7 +643,7 @@ class MultiTask(Task):
         input_ids = torch.as_tensor(input_ids).long()
         parts = []
         for task, rows in self._parts(input_ids, tokenizer):
-            candidates = task.action_candidates(input_ids[rows], tokenizer)
+            candidates = task.inner.action_candidates(input_ids[rows, 1:], tokenizer)
             if candidates is None:
                 return None
             parts.append((rows, candidates))
@@ -656,8 +664,8 @@ class MultiTask(Task):
         out = torch.zeros(candidates.shape, dtype=torch.bool, device=input_ids.device)
         for task, rows in self._parts(input_ids, tokenizer):
             # Padding columns (the pad id) are never allowed by any task.
-            out[rows] = task.candidate_mask(input_ids[rows], prefix[rows], candidates[rows],
-                                            tokenizer)  # fmt: skip
+            out[rows] = task.inner.candidate_mask(input_ids[rows, 1:], prefix[rows],
+                                                  candidates[rows], tokenizer)  # fmt: skip
         return out
 
     def _step_mask(self, *args: Any) -> Any:  # pragma: no cover — action_mask overrides

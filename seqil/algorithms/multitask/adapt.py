@@ -144,7 +144,6 @@ def adapt(config: AdaptConfig) -> dict[str, Any]:
     import torch
     from transformers import set_seed
 
-    from seqil.algorithms.multitask.meta import bc_loss, named_params
     from seqil.algorithms.setup import Prepared
     from seqil.algorithms.trainer import evaluate_policy
     from seqil.models import load_model, load_tokenizer
@@ -181,7 +180,7 @@ def adapt(config: AdaptConfig) -> dict[str, Any]:
     )  # fmt: skip
     steps = config.steps if config.shots > 0 else 0
     if steps:
-        _fine_tune(prepared, config, steps, bc_loss(model), named_params)
+        _fine_tune(prepared, config, steps)
     model.eval()
     with torch.no_grad():
         metrics, records = evaluate_policy(prepared)
@@ -198,14 +197,18 @@ def adapt(config: AdaptConfig) -> dict[str, Any]:
     return metrics
 
 
-def _fine_tune(prepared: Any, config: AdaptConfig, steps: int, loss_fn: Any, params_of: Any):
+def _fine_tune(prepared: Any, config: AdaptConfig, steps: int) -> None:
+    """``steps`` optimizer steps of the BC loss on the k demonstrations (or on DAgger's
+    relabelled roll-ins of them), in place on ``prepared.model``."""
     import numpy as np
     import torch
 
     from seqil.algorithms.collect import collect
     from seqil.algorithms.data import Collator
+    from seqil.algorithms.multitask.meta import bc_loss, named_params
 
     model = prepared.model
+    loss_fn = bc_loss(model)
     model.train()
     parameters = [p for p in model.parameters() if p.requires_grad]
     if config.optimizer == "sgd":
@@ -235,7 +238,7 @@ def _fine_tune(prepared: Any, config: AdaptConfig, steps: int, loss_fn: Any, par
                 order += rng.permutation(len(rows)).tolist()
             chosen, order = order[:size], order[size:]
             batch = {k: v.to(device) for k, v in collate([rows[i] for i in chosen]).items()}
-            loss = loss_fn(params_of(model), batch)
+            loss = loss_fn(named_params(model), batch)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

@@ -18,15 +18,7 @@ def set_family_task(config: Any, example: str) -> None:
             f"{config.algo} trains on the data its family file names: give --family, not "
             "--data / --dataset"
         )
-    options: Any = config.task_options or {}
-    if isinstance(options, str):
-        try:
-            options = json.loads(options)
-        except json.JSONDecodeError as error:
-            raise SeqilError(f"task_options: not valid JSON ({error})") from None
-    if not isinstance(options, dict):
-        raise SeqilError("task_options: expected a JSON object")
-    options = dict(options)
+    options = config.parsed_task_options()
     if config.family is not None:
         options["family"] = config.family
     if options.get("family") is None:
