@@ -12,11 +12,19 @@ For every seed, six initialisations are built on the meta-training family
 
 Each is adapted by ``seqil adapt`` to every held-out task of ``families/meta_test.yaml``
 from k ∈ {1, 5, 20, 100} demonstrations (the same k demonstrations for every
-initialisation of a seed), with the same adaptation for all (``--adapt-steps`` Adam steps,
-``--adapt-lr``), and scored on the task's test split. The report gives mean and 95 % t
-interval over seeds per (target, initialisation, k) and plots the curves.
+initialisation of a seed) and scored on the task's test split. The report gives mean and
+95 % t interval over seeds per (target, initialisation, k) and plots the curves.
 
-    python tasks/multitask/few_shot.py --seeds 5                 # run (resumable), report
+How to adapt is itself a choice, and the meta-learners were trained for one particular
+adaptation (their inner loop: a few SGD steps), so it is made per initialisation on the
+validation split: ``--adapt`` lists settings ``optimizer:lr:steps``; a validation run
+adapts with all of them, and ``--choose-from`` its ``report.json`` gives each
+initialisation the setting with the highest validation score (mean over targets and k)
+for the test run.
+
+    python tasks/multitask/few_shot.py --seeds 1 --eval-split validation \
+        --adapt adam:1e-3:20,adam:1e-3:100,sgd:0.1:3,sgd:0.1:100 --output-dir runs/fs-dev
+    python tasks/multitask/few_shot.py --seeds 5 --choose-from runs/fs-dev/report.json
     python tasks/multitask/few_shot.py --report-only
 """
 
@@ -43,8 +51,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--shots", default="1,5,20,100")
     parser.add_argument("--passes", type=int, default=1200, help="P: gradient passes per init")
-    parser.add_argument("--adapt-steps", type=int, default=20)
-    parser.add_argument("--adapt-lr", type=float, default=1e-3)
+    parser.add_argument(
+        "--adapt",
+        default="adam:1e-3:20",
+        help="adaptation settings optimizer:lr:steps, comma-separated (each init gets all)",
+    )
+    parser.add_argument(
+        "--choose-from",
+        default=None,
+        help="a validation report.json: each init adapts only with its best setting there",
+    )
     parser.add_argument("--max-test-examples", type=int, default=200, help="per target")
     parser.add_argument(
         "--eval-split", default="test", help="the split scored (validation for calibrating)"
@@ -56,7 +72,41 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--report-only", action="store_true")
     parser.add_argument("--export", default=None, help="copy report, figure and scores here")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    args.settings = [parse_setting(text) for text in args.adapt.split(",")]
+    return args
+
+
+def parse_setting(text: str) -> tuple[str, float, int]:
+    """``"adam:1e-3:20"`` → ``("adam", 0.001, 20)``, with a clear error otherwise."""
+    parts = text.strip().replace("_", ":").split(":")
+    try:
+        optimizer, lr, steps = parts[0], float(parts[1]), int(parts[2])
+    except (IndexError, ValueError):
+        raise SystemExit(
+            f"--adapt: {text!r}: expected optimizer:lr:steps, e.g. adam:1e-3:20"
+        ) from None
+    if optimizer not in ("adam", "sgd") or lr <= 0 or steps < 0 or len(parts) != 3:
+        raise SystemExit(f"--adapt: {text!r}: expected adam|sgd, lr > 0, steps >= 0")
+    return optimizer, lr, steps
+
+
+def setting_tag(setting: tuple[str, float, int]) -> str:
+    """The setting's folder name, ``adam_0.001_20`` (``parse_setting`` reads it back)."""
+    optimizer, lr, steps = setting
+    return f"{optimizer}_{lr:g}_{steps}"
+
+
+def choose_settings(report_file: str) -> dict[str, str]:
+    """Per initialisation, the setting whose mean validation score (over targets, k) is highest."""
+    report = json.loads(Path(report_file).read_text(encoding="utf-8"))
+    if report.get("split") == "test":
+        raise SystemExit(f"--choose-from {report_file}: a test-split report; choose on validation")
+    means: dict[str, dict[str, list[float]]] = {}
+    for row in report["rows"]:
+        means.setdefault(row["method"], {}).setdefault(row["setting"], []).append(row["score"][0])
+    return {method: max(by, key=lambda tag: sum(by[tag]) / len(by[tag]))
+            for method, by in means.items()}  # fmt: skip
 
 
 # ---------------------------------------------------------------------------- base runs
@@ -120,8 +170,8 @@ def make_scratch(joint: Path, folder: Path, seed: int) -> None:
 # ---------------------------------------------------------------------------- adaptation
 
 
-def adapt_cell(args: argparse.Namespace, base: Path, target: str, shots: int, seed: int,
-               folder: Path) -> dict[str, Any]:  # fmt: skip
+def adapt_cell(args: argparse.Namespace, setting: tuple[str, float, int], base: Path, target: str,
+               shots: int, seed: int, folder: Path) -> dict[str, Any]:  # fmt: skip
     from seqil.algorithms.multitask.adapt import AdaptConfig, adapt
 
     scores = folder / "metrics.json"
@@ -129,7 +179,7 @@ def adapt_cell(args: argparse.Namespace, base: Path, target: str, shots: int, se
         return json.loads(scores.read_text(encoding="utf-8"))
     config = AdaptConfig(
         model=str(base), task=target, family=META_TEST, output_dir=str(folder), shots=shots,
-        steps=args.adapt_steps, learning_rate=args.adapt_lr, seed=seed,
+        optimizer=setting[0], learning_rate=setting[1], steps=setting[2], seed=seed,
         eval_split=args.eval_split,
         max_eval_examples=args.max_test_examples,
     )  # fmt: skip
@@ -153,6 +203,15 @@ def main(argv: list[str] | None = None) -> int:
         (out / "families" / f"{name}.yaml").write_text(json.dumps(spec, indent=2) + "\n")
     targets = load_family(META_TEST).members
     shots = [int(k) for k in args.shots.split(",")]
+    tags = {setting_tag(setting): setting for setting in args.settings}
+    chosen = {method: list(tags) for method in METHODS}
+    if args.choose_from:
+        best = choose_settings(args.choose_from)
+        missing = [m for m in METHODS if m not in best]
+        if missing:
+            raise SystemExit(f"--choose-from {args.choose_from}: no rows for {missing}")
+        chosen = {method: [best[method]] for method in METHODS}
+        tags = {tag: parse_setting(tag) for tag in best.values()}
     if not args.report_only:
         jobs = []
         for seed in range(args.seeds):
@@ -165,19 +224,18 @@ def main(argv: list[str] | None = None) -> int:
         import torch
 
         torch.set_num_threads(args.jobs)
-        cells = [(seed, method, target, k) for seed in range(args.seeds) for method in METHODS
-                 for target in targets for k in shots]  # fmt: skip
-        for seed, method, target, k in tqdm(cells, desc="adaptations"):
+        cells = [(seed, method, tag, target, k) for seed in range(args.seeds) for method in METHODS
+                 for tag in chosen[method] for target in targets for k in shots]  # fmt: skip
+        for seed, method, tag, target, k in tqdm(cells, desc="adaptations"):
             root = out / f"seed{seed}"
             if method == "scratch":
                 make_scratch(root / "joint", root / "scratch", seed)
             base = root / (f"single_{target.task}" if method == "single" else method)
             if not (base / "metrics.json").is_file():
                 continue
-            adapt_cell(
-                args, base, target.name, k, seed, root / "adapt" / method / f"{target.name}-k{k}"
-            )
-    report = build_report(args, targets, shots)
+            folder = root / "adapt" / tag / method / f"{target.name}-k{k}"
+            adapt_cell(args, tags[tag], base, target.name, k, seed, folder)
+    report = build_report(args, targets, shots, chosen)
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     (out / "report.md").write_text(to_markdown(report), encoding="utf-8")
     plot(report, out / "few_shot.png")
@@ -202,31 +260,27 @@ def _t_interval(values: list[float]) -> list[float]:
     return [mean, mean - half, mean + half]
 
 
-def build_report(args: argparse.Namespace, targets: Any, shots: list[int]) -> dict[str, Any]:
+def build_report(args: argparse.Namespace, targets: Any, shots: list[int],
+                 chosen: dict[str, list[str]]) -> dict[str, Any]:  # fmt: skip
     out = Path(args.output_dir)
     rows = []
     for target in targets:
         for method in METHODS:
-            for k in shots:
-                values = []
-                for seed in range(args.seeds):
-                    path = (
-                        out
-                        / f"seed{seed}"
-                        / "adapt"
-                        / method
-                        / f"{target.name}-k{k}"
-                        / "metrics.json"
-                    )
-                    if path.is_file():
-                        metrics = json.loads(path.read_text(encoding="utf-8"))
-                        values.append(metrics[f"{target.name}/{target.metric}"])
-                if values:
-                    rows.append({"target": target.name, "metric": target.metric,
-                                 "method": method, "shots": k, "seeds": len(values),
-                                 "score": _t_interval(values), "values": values})  # fmt: skip
-    return {"passes": args.passes, "adapt_steps": args.adapt_steps, "adapt_lr": args.adapt_lr,
-            "split": args.eval_split,
+            for tag in chosen[method]:
+                for k in shots:
+                    values = []
+                    for seed in range(args.seeds):
+                        cell = out / f"seed{seed}" / "adapt" / tag / method / f"{target.name}-k{k}"
+                        if (cell / "metrics.json").is_file():
+                            metrics = json.loads((cell / "metrics.json").read_text("utf-8"))
+                            values.append(metrics[f"{target.name}/{target.metric}"])
+                    if values:
+                        rows.append({"target": target.name, "metric": target.metric,
+                                     "method": method, "setting": tag, "shots": k,
+                                     "seeds": len(values), "score": _t_interval(values),
+                                     "values": values})  # fmt: skip
+    return {"passes": args.passes, "adapt": args.adapt, "chosen_from": args.choose_from,
+            "chosen": chosen, "split": args.eval_split,
             "max_test_examples": args.max_test_examples, "rows": rows}  # fmt: skip
 
 
@@ -242,18 +296,26 @@ def to_markdown(report: dict[str, Any]) -> str:
                   "mean [95 % t CI], seeds)", "",
                   "| init | " + " | ".join(f"k = {k}" for k in shots) + " |",
                   "|---|" + "---|" * len(shots)]  # fmt: skip
-        for method in METHODS:
+        for method, tag in _lines(rows):
             cells = []
             for k in shots:
-                hit = [r for r in rows if r["method"] == method and r["shots"] == k]
+                hit = [
+                    r for r in rows if (r["method"], r["setting"], r["shots"]) == (method, tag, k)
+                ]
                 if hit:
                     mean, low, high = hit[0]["score"]
                     cells.append(f"{mean:.3f} [{low:.3f}, {high:.3f}] ({hit[0]['seeds']})")
                 else:
                     cells.append("–")
-            lines.append(f"| {method} | " + " | ".join(cells) + " |")
+            lines.append(f"| {method} ({tag}) | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
+
+
+def _lines(rows: list[dict[str, Any]]) -> list[tuple[str, str]]:
+    """The (initialisation, adaptation setting) pairs of ``rows``, in METHODS order."""
+    pairs = {(r["method"], r["setting"]) for r in rows}
+    return sorted(pairs, key=lambda pair: (METHODS.index(pair[0]), pair[1]))
 
 
 def plot(report: dict[str, Any], path: Path) -> None:
@@ -270,12 +332,14 @@ def plot(report: dict[str, Any], path: Path) -> None:
     fig, axes = plt.subplots(1, len(targets), figsize=(4.2 * len(targets), 3.4), squeeze=False)
     for ax, target in zip(axes[0], targets, strict=True):
         rows = [r for r in report["rows"] if r["target"] == target]
-        for method in METHODS:
-            mine = sorted((r for r in rows if r["method"] == method), key=lambda r: r["shots"])
-            if not mine:
-                continue
+        pairs = _lines(rows)
+        for method, tag in pairs:
+            mine = sorted((r for r in rows if (r["method"], r["setting"]) == (method, tag)),
+                          key=lambda r: r["shots"])  # fmt: skip
+            several = sum(m == method for m, _ in pairs) > 1
             ks = [r["shots"] for r in mine]
-            ax.plot(ks, [r["score"][0] for r in mine], marker="o", label=method)
+            label = f"{method} {tag}" if several else method
+            ax.plot(ks, [r["score"][0] for r in mine], marker="o", label=label)
             ax.fill_between(ks, [r["score"][1] for r in mine], [r["score"][2] for r in mine],
                             alpha=0.15)  # fmt: skip
         ax.set_xscale("log")
