@@ -21,6 +21,9 @@ from typing import Any
 from seqil.errors import SeqilError
 
 TOKENIZER_DIR = "tokenizer"
+
+MIXTURE_FILE = "mixture.json"
+"""A mixture run's record (``em_mixture``): its cluster folders, priors and routing rule."""
 CONFIG_FILE = "config.seqil.json"
 #: A reward-learning run's reward model (safetensors; the lattice policy's too).
 REWARD_MODEL_FILE = "reward_model.safetensors"

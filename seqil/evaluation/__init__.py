@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from seqil.errors import SeqilError
+from seqil.runs import MIXTURE_FILE
 from seqil.tasks.family import MultiTask
 
 __all__ = [
@@ -205,6 +206,12 @@ def run_evaluation(
     from seqil.evaluation.report import build_report, write_report
 
     started = time.perf_counter()
+    if (Path(model) / MIXTURE_FILE).is_file():
+        return _evaluate_mixture(
+            model, task=task, data=data, dataset=dataset, split=split, beams=beams,
+            max_examples=max_examples, output=output, task_options=task_options,
+            batch_size=batch_size, min_count=min_count, progress=progress, started=started,
+        )  # fmt: skip
     loaded = load_run_split(
         model, task=task, data=data, dataset=dataset, split=split, max_examples=max_examples,
         task_options=task_options, trust_remote_code=trust_remote_code, beams=beams,
@@ -254,6 +261,79 @@ def run_evaluation(
     report = build_report(
         result, meta=meta, min_count=min_count, bag_task=task_name == "descramble"
     )
+    report["seconds"] = time.perf_counter() - started
+    if output:
+        write_report(report, result.records, output)
+    return report
+
+
+def _evaluate_mixture(
+    model: str, *, split: str, beams: Sequence[int], output: str | None, batch_size: int,
+    min_count: int, progress: bool, started: float, **load: Any,
+) -> dict[str, Any]:  # fmt: skip
+    """An ``em_mixture`` run: every input routed by the run's rule (the cluster most sure
+    of its own greedy output), the routed mixture evaluated as one policy (one report), with
+    the routes and — where the split keeps its hidden origin — their agreement with it and
+    each origin's metrics beside it."""
+    import torch
+
+    from seqil.evaluation.evaluate import evaluate_exposure
+    from seqil.evaluation.policies import MixturePolicy
+    from seqil.evaluation.report import build_report, write_report
+    from seqil.mdp.actions import TaskActions
+    from seqil.mdp.mixture import route_by_confidence
+    from seqil.metrics.clustering import cluster_agreement
+    from seqil.tasks.pooled import ORIGIN_COLUMN
+
+    mixture = json.loads((Path(model) / MIXTURE_FILE).read_text(encoding="utf-8"))
+    folders = [str(Path(model) / d) for d in mixture.get("cluster_dirs", [])]
+    if not folders:
+        raise SeqilError(f"{Path(model) / MIXTURE_FILE}: no cluster_dirs")
+    loaded = load_run_split(folders[0], beams=beams, **load)
+    models = [loaded.model] + [load_policy(f)[0] for f in folders[1:]]
+    the_task, tokenizer, raw, encoded = loaded.task, loaded.tokenizer, loaded.raw, loaded.encoded
+    pad, eos = int(tokenizer.pad_token_id), int(tokenizer.eos_token_id)
+    vocab = int(loaded.model.config.vocab_size)
+    with torch.no_grad():
+        routes, _, _ = route_by_confidence(
+            models, TaskActions(the_task, tokenizer, vocab), encoded,
+            max_length=the_task.max_target_length, eos_id=eos, pad_id=pad,
+            batch_size=batch_size, progress=progress,
+        )  # fmt: skip
+        keys = {tuple(t for t in row if t != pad): r
+                for row, r in zip(encoded["input_ids"], routes, strict=True)}  # fmt: skip
+        result = evaluate_exposure(
+            MixturePolicy(models, keys, pad), the_task, tokenizer, encoded, raw, beams=beams,
+            batch_size=batch_size, vocab_size=vocab, progress=progress,
+        )  # fmt: skip
+    for record, route in zip(result.records, routes, strict=True):
+        record["cluster"] = route
+    block: dict[str, Any] = {
+        "clusters": len(models), "priors": mixture.get("priors"),
+        "routing": mixture.get("routing"),
+        "routed": [sum(r == j for r in routes) for j in range(len(models))],
+    }  # fmt: skip
+    if ORIGIN_COLUMN in raw.column_names:
+        origins = list(raw[ORIGIN_COLUMN])
+        block["routing_agreement"] = cluster_agreement(routes, origins)
+        predictions = [the_task.decode(o, tokenizer) for o in result.outputs]
+        references = [list(r) for r in raw["references"]]
+        block["per_origin"] = {}
+        for origin in dict.fromkeys(origins):
+            mine = [i for i, o in enumerate(origins) if o == origin]
+            block["per_origin"][origin] = {
+                "examples": len(mine),
+                "routed": [sum(routes[i] == j for i in mine) for j in range(len(models))],
+                **the_task.compute_metrics([predictions[i] for i in mine],
+                                           [references[i] for i in mine]),
+            }  # fmt: skip
+    meta = {
+        "model": str(model), "task": loaded.task_name, "task_options": loaded.options,
+        "split": split, "data": loaded.data or loaded.dataset, "teacher": None,
+        "beams": sorted(set(int(b) for b in beams)),
+    }  # fmt: skip
+    report = build_report(result, meta=meta, min_count=min_count)
+    report["mixture"] = block
     report["seconds"] = time.perf_counter() - started
     if output:
         write_report(report, result.records, output)

@@ -170,3 +170,80 @@ class StepwisePolicy:
 
     def beam(self, *args: Any, **kwargs: Any) -> list[list[int]]:
         raise SeqilError(f"{type(self).__name__} decodes greedily only (no beam search)")
+
+
+class MixturePolicy:
+    """K policies and a fixed route per source (an ``em_mixture`` run routed at test time):
+    every pass sends each row to its source's policy and gathers the rows back in order.
+
+    Args:
+        models: the K encoder-decoder models (one tokenizer).
+        routes: {source token ids without padding: policy index}.
+        pad_id: the padding id (and decoder start when the configs name none).
+    """
+
+    def __init__(
+        self, models: list[torch.nn.Module], routes: dict[tuple[int, ...], int], pad_id: int
+    ) -> None:
+        self.policies = [ModelPolicy(m, pad_id) for m in models]
+        starts = {p.start_id for p in self.policies}
+        if len(starts) != 1:
+            raise SeqilError(f"the mixture's policies start decoding differently: {starts}")
+        self.start_id = starts.pop()
+        self.routes, self.pad_id = routes, int(pad_id)
+
+    def route(self, input_ids: torch.Tensor) -> list[int]:
+        out = []
+        for row in input_ids.tolist():
+            key = tuple(t for t in row if t != self.pad_id)
+            if key not in self.routes:
+                raise SeqilError("a source the mixture was not routed for (route the split first)")
+            out.append(self.routes[key])
+        return out
+
+    def _parts(self, input_ids: torch.Tensor) -> list[tuple[int, list[int]]]:
+        routes = self.route(input_ids)
+        return [(j, [i for i, r in enumerate(routes) if r == j]) for j in sorted(set(routes))]
+
+    @torch.no_grad()
+    def logits(
+        self, input_ids: torch.Tensor, attention_mask: torch.Tensor, decoder_input_ids: torch.Tensor
+    ) -> torch.Tensor:
+        out: torch.Tensor | None = None
+        for j, rows in self._parts(input_ids):
+            index = torch.tensor(rows)
+            part = self.policies[j].logits(input_ids[index], attention_mask[index],
+                                           decoder_input_ids[index])  # fmt: skip
+            if out is None:
+                out = torch.empty((input_ids.shape[0], *part.shape[1:]), dtype=part.dtype)
+            out[index] = part
+        assert out is not None
+        return out
+
+    def _decode(self, how: str, input_ids: torch.Tensor, attention_mask: torch.Tensor,
+                **kwargs: Any) -> list[list[int]]:  # fmt: skip
+        actions = kwargs.pop("actions")
+        out: list[list[int]] = [[] for _ in range(input_ids.shape[0])]
+        for j, rows in self._parts(input_ids):
+            index = torch.tensor(rows)
+            decoded = getattr(self.policies[j], how)(
+                input_ids[index], attention_mask[index], actions=actions, **kwargs
+            )
+            for i, row in zip(rows, decoded, strict=True):
+                out[i] = row
+        return out
+
+    def greedy(
+        self, input_ids: torch.Tensor, attention_mask: torch.Tensor, *, actions: Any,
+        max_length: int, eos_id: int, pad_id: int,
+    ) -> list[list[int]]:  # fmt: skip
+        return self._decode("greedy", input_ids, attention_mask, actions=actions,
+                            max_length=max_length, eos_id=eos_id, pad_id=pad_id)  # fmt: skip
+
+    def beam(
+        self, input_ids: torch.Tensor, attention_mask: torch.Tensor, *, actions: Any,
+        max_length: int, eos_id: int, pad_id: int, num_beams: int,
+    ) -> list[list[int]]:  # fmt: skip
+        return self._decode("beam", input_ids, attention_mask, actions=actions,
+                            max_length=max_length, eos_id=eos_id, pad_id=pad_id,
+                            num_beams=num_beams)  # fmt: skip

@@ -11,6 +11,8 @@ name           oracle           metrics                          embedded defaul
                                 rougeLsum                        paragraphs, lead sentence)
 ``multitask``  ``routed``       per task (``seqil evaluate``     none: every task's data are
                (each task's)    reports each)                    named in the family file
+``pooled``     its experts'     its experts' task's (and per     none: every expert's data are
+               task's           origin, ``seqil evaluate``)      named in the family file
 =============  ===============  ===============================  ==============================
 
 Each task module's docstring describes its data formats and options; ``Task`` (in
@@ -31,6 +33,7 @@ _REGISTRY: dict[str, str] = {
     "descramble": "seqil.tasks.descramble:DescrambleTask",
     "summarize": "seqil.tasks.summarize:SummarizeTask",
     "multitask": "seqil.tasks.family:MultiTask",
+    "pooled": "seqil.tasks.pooled:PooledTask",
 }
 
 __all__ = ["Task", "TaskOptions", "get_task", "get_task_class", "list_tasks", "option_help"]

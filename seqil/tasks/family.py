@@ -95,7 +95,7 @@ class FamilyMember:
         if not isinstance(self.name, str) or not _NAME.match(self.name):
             raise SeqilError(f"name: expected [a-z0-9_] starting with a letter or digit, got "
                              f"{self.name!r}")  # fmt: skip
-        tasks = [t for t in list_tasks() if t != FAMILY_TASK]
+        tasks = [t for t in list_tasks() if t not in (FAMILY_TASK, "pooled")]
         if self.task not in tasks:
             raise SeqilError(f"task: expected one of {', '.join(tasks)}, got {self.task!r}")
         if self.data is not None and (not isinstance(self.data, str) or not self.data.strip()):

@@ -9,10 +9,11 @@ from seqil.errors import SeqilError
 from seqil.tasks.family import FAMILY_TASK
 
 
-def set_family_task(config: Any, example: str) -> None:
-    """Set ``config.task`` to the multitask task and ``config.task_options`` (a JSON
-    string) to hold ``family`` — from ``config.family``, or already there (a saved run's
-    config read back). ``example`` names a family file for the error message."""
+def set_family_task(config: Any, example: str, task: str = FAMILY_TASK) -> None:
+    """Set ``config.task`` to ``task`` (the multitask task, or the pooled one) and
+    ``config.task_options`` (a JSON string) to hold ``family`` — from ``config.family``, or
+    already there (a saved run's config read back). ``example`` names a family file for
+    the error message."""
     if config.data or config.dataset:
         raise SeqilError(
             f"{config.algo} trains on the data its family file names: give --family, not "
@@ -23,5 +24,5 @@ def set_family_task(config: Any, example: str) -> None:
         options["family"] = config.family
     if options.get("family") is None:
         raise SeqilError(f"{config.algo} needs --family: a family file such as {example}")
-    config.task = FAMILY_TASK
+    config.task = task
     config.task_options = json.dumps(options)
