@@ -19,6 +19,7 @@ from typing import Any
 from seqil.errors import SeqilError
 from seqil.runs import MIXTURE_FILE
 from seqil.tasks.family import MultiTask
+from seqil.tasks.pooled import ORIGIN_COLUMN
 
 __all__ = [
     "LATTICE_DECODE",
@@ -259,12 +260,34 @@ def run_evaluation(
         "beams": sorted(set(int(b) for b in beams)),
     }
     report = build_report(
-        result, meta=meta, min_count=min_count, bag_task=task_name == "descramble"
-    )
+        result, meta=meta, min_count=min_count,
+        bag_task=getattr(the_task, "kind", task_name) == "descramble",  # a pool: its experts'
+    )  # fmt: skip
+    origins = per_origin_metrics(the_task, tokenizer, raw, result.outputs)
+    if origins is not None:
+        report["per_origin"] = origins  # a pooled task's split: each hidden expert apart
     report["seconds"] = time.perf_counter() - started
     if output:
         write_report(report, result.records, output)
     return report
+
+
+def per_origin_metrics(
+    task: Any, tokenizer: Any, raw: Any, outputs: Sequence[Sequence[int]]
+) -> dict[str, dict[str, Any]] | None:
+    """The greedy outputs' task metrics on each origin's rows of a pooled split (None for a
+    split without the hidden ``origin`` column), origins in their first-seen order."""
+    if ORIGIN_COLUMN not in raw.column_names:
+        return None
+    origins = list(raw[ORIGIN_COLUMN])
+    predictions = [task.decode(o, tokenizer) for o in outputs]
+    references = [list(r) for r in raw["references"]]
+    out: dict[str, dict[str, Any]] = {}
+    for origin in dict.fromkeys(origins):
+        mine = [i for i, o in enumerate(origins) if o == origin]
+        scores = task.compute_metrics([predictions[i] for i in mine], [references[i] for i in mine])
+        out[origin] = {"examples": len(mine), **{k: float(v) for k, v in scores.items()}}
+    return out
 
 
 def _evaluate_mixture(
@@ -283,7 +306,6 @@ def _evaluate_mixture(
     from seqil.mdp.actions import TaskActions
     from seqil.mdp.mixture import route_by_confidence
     from seqil.metrics.clustering import cluster_agreement
-    from seqil.tasks.pooled import ORIGIN_COLUMN
 
     mixture = json.loads((Path(model) / MIXTURE_FILE).read_text(encoding="utf-8"))
     folders = [str(Path(model) / d) for d in mixture.get("cluster_dirs", [])]
@@ -316,23 +338,17 @@ def _evaluate_mixture(
     if ORIGIN_COLUMN in raw.column_names:
         origins = list(raw[ORIGIN_COLUMN])
         block["routing_agreement"] = cluster_agreement(routes, origins)
-        predictions = [the_task.decode(o, tokenizer) for o in result.outputs]
-        references = [list(r) for r in raw["references"]]
-        block["per_origin"] = {}
-        for origin in dict.fromkeys(origins):
-            mine = [i for i, o in enumerate(origins) if o == origin]
-            block["per_origin"][origin] = {
-                "examples": len(mine),
-                "routed": [sum(routes[i] == j for i in mine) for j in range(len(models))],
-                **the_task.compute_metrics([predictions[i] for i in mine],
-                                           [references[i] for i in mine]),
-            }  # fmt: skip
+        block["per_origin"] = per_origin_metrics(the_task, tokenizer, raw, result.outputs)
+        for origin, row in block["per_origin"].items():
+            mine = [r for r, o in zip(routes, origins, strict=True) if o == origin]
+            row["routed"] = [mine.count(j) for j in range(len(models))]
     meta = {
         "model": str(model), "task": loaded.task_name, "task_options": loaded.options,
         "split": split, "data": loaded.data or loaded.dataset, "teacher": None,
         "beams": sorted(set(int(b) for b in beams)),
     }  # fmt: skip
-    report = build_report(result, meta=meta, min_count=min_count)
+    report = build_report(result, meta=meta, min_count=min_count,
+                          bag_task=getattr(the_task, "kind", None) == "descramble")  # fmt: skip
     report["mixture"] = block
     report["seconds"] = time.perf_counter() - started
     if output:

@@ -20,7 +20,7 @@ EXPECTED = {
 
 
 def test_list_and_get() -> None:
-    assert list_tasks() == ["descramble", "multitask", "ner", "summarize"]
+    assert list_tasks() == ["descramble", "multitask", "ner", "pooled", "summarize"]
     for name, (oracle, metrics) in EXPECTED.items():
         task = get_task(name)
         assert isinstance(task, Task) and task.name == name
@@ -31,9 +31,9 @@ def test_list_and_get() -> None:
 def test_unknown_task_names_the_known_ones() -> None:
     with pytest.raises(UnknownNameError) as info:
         get_task("translate")
-    assert "translate" in str(info.value) and "descramble, multitask, ner, summarize" in str(
+    assert "translate" in str(
         info.value
-    )
+    ) and "descramble, multitask, ner, pooled, summarize" in str(info.value)
     assert isinstance(info.value, SeqilError)
 
 

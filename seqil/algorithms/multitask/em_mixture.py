@@ -319,14 +319,18 @@ class PolicyClusters:
         batch = self.collate([{"input_ids": r["input_ids"], "labels": r["labels"]} for r in rows])
         return {k: v.to(self.device) for k, v in batch.items()}
 
-    def train_cluster(self, j: int, weights: torch.Tensor | None, steps: int) -> None:
+    def train_cluster(
+        self, j: int, weights: torch.Tensor | None, steps: int, desc: str | None = None
+    ) -> None:
         """``steps`` Adam steps of cluster j on batches drawn ∝ ``weights`` [n] (None:
         uniformly, each row once per pass)."""
+        from tqdm.auto import tqdm
+
         model, optimizer = self.models[j], self.optimizers[j]
         model.train()
         n = len(self.rows)
         order: list[int] = []
-        for _ in range(steps):
+        for _ in tqdm(range(steps), desc=desc or f"M-step (cluster {j})", leave=False):
             if weights is None:
                 if len(order) < self.batch_size:
                     order += torch.randperm(n, generator=self.generator).tolist()
@@ -482,7 +486,7 @@ def train(config: EMMixtureConfig) -> dict[str, Any]:
                                   config.per_device_eval_batch_size)  # fmt: skip
         resumed = _load_state(config, clusters)
     if resumed is None:
-        base.train_cluster(0, None, config.init_steps)  # the shared starting policy
+        base.train_cluster(0, None, config.init_steps, "BC start")  # every cluster's start
         clusters = PolicyClusters(base.models[0], rows, k, config.m_step_steps,
                                   config.learning_rate, config.per_device_train_batch_size,
                                   prepared.pad_id, config.seed + 1,
