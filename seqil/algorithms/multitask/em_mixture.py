@@ -24,10 +24,12 @@ quantity behaviour cloning maximises, so the E- and M-steps optimise one objecti
 every cluster's starting policy; what differs is the first responsibilities:
 
 - ``kmeans`` (default): k-means (scikit-learn, 10 restarts) of the sources' TF-IDF vectors
-  reduced to ``kmeans_dims`` dimensions (LSA), as hard responsibilities for the first
-  M-step. Experts that differ in what they are shown (tweets against Wikipedia) are told
-  apart by the source alone, at no training step; and K copies of one policy are a fixed
-  point of EM, which a partition of the data breaks at once.
+  (``kmeans_features``: character 1–3-grams with case kept, or words) reduced to
+  ``kmeans_dims`` dimensions (LSA), as hard responsibilities for the first M-step.
+  Experts that differ in what they are shown (tweets against Wikipedia) are told apart by
+  the source alone, at no training step; and K copies of one policy are a fixed point of
+  EM, which a partition of the data breaks at once. (Character n-grams were chosen over
+  words after comparing the two on the training pools' purity: tasks/multitask/README.md.)
 - ``perturbed_bc``: each copy first trained ``m_step_steps`` more on its own order of the
   whole pool, then an E-step. For experts shown the same inputs (two annotators of one
   corpus) the sources carry no signal; the copies then differ only by their data orders,
@@ -68,6 +70,7 @@ from seqil.metrics.clustering import cluster_agreement, cluster_origins
 from seqil.runs import MIXTURE_FILE
 
 INITS = ("kmeans", "perturbed_bc")
+KMEANS_FEATURES = ("char", "word")
 ROUTINGS = ("confidence",)
 MIXTURE_FORMAT = 1
 STATE_DIR = "em"
@@ -96,6 +99,10 @@ class EMMixtureConfig(ImitationConfig):
         default=500, metadata={"help": "BC steps of the starting policy every cluster copies"}
     )
     kmeans_dims: int = field(default=100, metadata={"help": "LSA dimensions of k-means' input"})
+    kmeans_features: str = field(
+        default="char",
+        metadata={"help": "k-means' TF-IDF terms: char (character 1-3-grams, cased) or word"},
+    )
     tolerance: float = field(
         default=1e-3,
         metadata={"help": "converged when L changes by less than this, nats per demonstration"},
@@ -125,6 +132,9 @@ class EMMixtureConfig(ImitationConfig):
             raise SeqilError(f"init must be one of {', '.join(INITS)}, got {self.init!r}")
         if self.init_steps < 0:
             raise SeqilError(f"init_steps must be >= 0, got {self.init_steps}")
+        if self.kmeans_features not in KMEANS_FEATURES:
+            raise SeqilError(f"kmeans_features must be one of {', '.join(KMEANS_FEATURES)}, "
+                             f"got {self.kmeans_features!r}")  # fmt: skip
         if self.kmeans_dims < 1:
             raise SeqilError(f"kmeans_dims must be >= 1, got {self.kmeans_dims}")
         if not (math.isfinite(self.tolerance) and self.tolerance >= 0):
@@ -382,9 +392,14 @@ class PolicyClusters:
 
 
 # ---------------------------------------------------------------------- initialisation
-def kmeans_responsibilities(sources: Sequence[str], k: int, dims: int, seed: int) -> torch.Tensor:
+def kmeans_responsibilities(
+    sources: Sequence[str], k: int, dims: int, seed: int, features: str = "char"
+) -> torch.Tensor:
     """[n, K] one-hot: k-means (10 restarts) of the sources' L2-normalised TF-IDF vectors
-    reduced by truncated SVD to ``dims`` (LSA), scikit-learn throughout."""
+    reduced by truncated SVD to ``dims`` (LSA), scikit-learn throughout. ``features``:
+    ``char`` — character 1–3-grams within words, case kept (a domain shows in its casing,
+    its @ / # / punctuation and its morphology as much as in its words); ``word`` — the
+    lower-cased words."""
     from sklearn.cluster import KMeans
     from sklearn.decomposition import TruncatedSVD
     from sklearn.feature_extraction.text import TfidfVectorizer
@@ -392,7 +407,15 @@ def kmeans_responsibilities(sources: Sequence[str], k: int, dims: int, seed: int
 
     if len(sources) < k:
         raise SeqilError(f"{len(sources)} demonstrations cannot fill {k} clusters")
-    tfidf = TfidfVectorizer(token_pattern=r"\S+", sublinear_tf=True).fit_transform(sources)
+    if features not in KMEANS_FEATURES:
+        raise SeqilError(f"kmeans_features must be one of {', '.join(KMEANS_FEATURES)}, got "
+                         f"{features!r}")  # fmt: skip
+    if features == "char":
+        vectorizer = TfidfVectorizer(analyzer="char_wb", ngram_range=(1, 3), lowercase=False,
+                                     sublinear_tf=True)  # fmt: skip
+    else:
+        vectorizer = TfidfVectorizer(token_pattern=r"\S+", sublinear_tf=True)
+    tfidf = vectorizer.fit_transform(sources)
     dims = min(dims, tfidf.shape[1] - 1, len(sources) - 1)
     points = tfidf
     if dims >= 1:
@@ -493,7 +516,8 @@ def train(config: EMMixtureConfig) -> dict[str, Any]:
                                   config.per_device_eval_batch_size)  # fmt: skip
         if config.init == "kmeans":
             z0 = kmeans_responsibilities(list(prepared.train_raw["source"]), k,
-                                         config.kmeans_dims, config.seed)  # fmt: skip
+                                         config.kmeans_dims, config.seed,
+                                         config.kmeans_features)  # fmt: skip
         else:
             for j in range(k):
                 clusters.train_cluster(j, None, config.m_step_steps)
