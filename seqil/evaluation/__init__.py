@@ -263,7 +263,7 @@ def run_evaluation(
         result, meta=meta, min_count=min_count,
         bag_task=getattr(the_task, "kind", task_name) == "descramble",  # a pool: its experts'
     )  # fmt: skip
-    origins = per_origin_metrics(the_task, tokenizer, raw, result.outputs)
+    origins = per_origin_metrics(the_task, tokenizer, raw, result.outputs, result.references)
     if origins is not None:
         report["per_origin"] = origins  # a pooled task's split: each hidden expert apart
     report["seconds"] = time.perf_counter() - started
@@ -273,10 +273,15 @@ def run_evaluation(
 
 
 def per_origin_metrics(
-    task: Any, tokenizer: Any, raw: Any, outputs: Sequence[Sequence[int]]
+    task: Any,
+    tokenizer: Any,
+    raw: Any,
+    outputs: Sequence[Sequence[int]],
+    encoded_references: Sequence[Sequence[int]],
 ) -> dict[str, dict[str, Any]] | None:
-    """The greedy outputs' task metrics on each origin's rows of a pooled split (None for a
-    split without the hidden ``origin`` column), origins in their first-seen order."""
+    """The greedy outputs' task metrics and token scores (against the encoded references)
+    on each origin's rows of a pooled split (None for a split without the hidden ``origin``
+    column), origins in their first-seen order."""
     if ORIGIN_COLUMN not in raw.column_names:
         return None
     origins = list(raw[ORIGIN_COLUMN])
@@ -285,7 +290,11 @@ def per_origin_metrics(
     out: dict[str, dict[str, Any]] = {}
     for origin in dict.fromkeys(origins):
         mine = [i for i, o in enumerate(origins) if o == origin]
-        scores = task.compute_metrics([predictions[i] for i in mine], [references[i] for i in mine])
+        scores = dict(task.compute_metrics([predictions[i] for i in mine],
+                                           [references[i] for i in mine]))  # fmt: skip
+        tokens = task.token_scores([outputs[i] for i in mine],
+                                   [encoded_references[i] for i in mine])  # fmt: skip
+        scores.update({name: sum(v) / max(len(v), 1) for name, v in tokens.items()})
         out[origin] = {"examples": len(mine), **{k: float(v) for k, v in scores.items()}}
     return out
 
@@ -338,7 +347,9 @@ def _evaluate_mixture(
     if ORIGIN_COLUMN in raw.column_names:
         origins = list(raw[ORIGIN_COLUMN])
         block["routing_agreement"] = cluster_agreement(routes, origins)
-        block["per_origin"] = per_origin_metrics(the_task, tokenizer, raw, result.outputs)
+        block["per_origin"] = per_origin_metrics(
+            the_task, tokenizer, raw, result.outputs, result.references
+        )
         for origin, row in block["per_origin"].items():
             mine = [r for r, o in zip(routes, origins, strict=True) if o == origin]
             row["routed"] = [mine.count(j) for j in range(len(models))]

@@ -53,7 +53,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--jobs", type=int, default=2, help="cells at a time")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
-    parser.add_argument("--max-test-examples", type=int, default=500, help="per expert")
+    parser.add_argument("--max-test-examples", type=int, default=300, help="per expert")
     parser.add_argument(
         "--em-options", default="", help="more `seqil train` options for the em row"
     )
@@ -206,7 +206,7 @@ def collect(args: argparse.Namespace, pool: str) -> dict[str, Any]:
                 "em_routed": routed["mixture"]["per_origin"][name][metric],
                 "em_own": own_score,
                 "pooled": pooled["per_origin"][name][metric],
-                "labelled": labelled[name]["metrics"]["greedy"][metric],
+                "labelled": labelled[name]["per_origin"][name][metric],
             }
         seeds[seed] = entry
     return {"metric": metric, "experts": family.names, "seeds": seeds}
