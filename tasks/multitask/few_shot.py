@@ -249,15 +249,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _t_interval(values: list[float]) -> list[float]:
-    import numpy as np
-    from scipy import stats
+    """[mean, low, high] over seeds: the 95 % t interval (NaN bounds for one seed)."""
+    from seqil.study.report import t_interval
 
-    values = np.asarray(values, dtype=float)
-    mean = float(values.mean())
-    if len(values) < 2:
-        return [mean, float("nan"), float("nan")]
-    half = float(stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / np.sqrt(len(values)))
-    return [mean, mean - half, mean + half]
+    interval = t_interval(values)
+    low, high = interval if interval else (float("nan"), float("nan"))
+    return [float(sum(values) / len(values)), low, high]
 
 
 def build_report(args: argparse.Namespace, targets: Any, shots: list[int],

@@ -161,16 +161,12 @@ def trivial_scores(args: argparse.Namespace, cells: list[dict[str, Any]]) -> dic
 
 
 def t_interval(values: list[float]) -> tuple[float, float, float]:
-    """(mean, low, high): the 95 % t interval of the mean over seeds."""
-    import numpy as np
-    from scipy import stats
+    """(mean, low, high): the 95 % t interval of the mean over seeds (NaN for one seed)."""
+    from seqil.study.report import t_interval as interval_of
 
-    values = np.asarray(values, dtype=float)
-    mean = float(values.mean())
-    if len(values) < 2:
-        return mean, float("nan"), float("nan")
-    half = float(stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / np.sqrt(len(values)))
-    return mean, mean - half, mean + half
+    interval = interval_of(values)
+    low, high = interval if interval else (float("nan"), float("nan"))
+    return float(sum(values) / len(values)), low, high
 
 
 def collect(args: argparse.Namespace, cells: list[dict[str, Any]]) -> dict[str, Any]:
