@@ -245,3 +245,63 @@ def soft_values(
     values = values[::-1]  # V_1 … V_T
     first = torch.zeros(rows, k, dtype=unary.dtype, device=unary.device)
     return torch.stack([first, *values], dim=1)
+
+
+# ---------------------------------------------------------------------- a linear CRF's θ
+def linear_crf_size(state_dim: int, tags: int) -> int:
+    """d of θ = [W (K × state_dim, row-major); b (K); A (K × K); start (K); end (K)]."""
+    return tags * state_dim + tags + tags * tags + 2 * tags
+
+
+def linear_crf_terms(
+    theta: torch.Tensor, states: torch.Tensor, tags: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(unary [B, T, K], transitions, start, end) of the linear reward r_θ: u(t, k) =
+    W_k · h_t + b_k over fixed states h [B, T, state_dim], θ flat as ``linear_crf_size``
+    lays it out (differentiable in θ)."""
+    dim = states.shape[-1]
+    if theta.dim() != 1 or theta.shape[0] != linear_crf_size(dim, tags):
+        raise SeqilError(f"θ must be [{linear_crf_size(dim, tags)}] for {tags} tags over "
+                         f"{dim}-wide states, got {tuple(theta.shape)}")  # fmt: skip
+    w, rest = theta[: tags * dim].reshape(tags, dim), theta[tags * dim :]
+    bias, rest = rest[:tags], rest[tags:]
+    transitions, rest = rest[: tags * tags].reshape(tags, tags), rest[tags * tags :]
+    start, end = rest[:tags], rest[tags:]
+    return states @ w.T + bias, transitions, start, end
+
+
+def linear_crf_nll(
+    theta: torch.Tensor,
+    states: torch.Tensor,
+    tags_seq: torch.Tensor,
+    lengths: torch.Tensor,
+    tags: int,
+    allowed: torch.Tensor | None = None,
+    pair_allowed: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The mean MaxEnt negative log-likelihood of demonstrations ``tags_seq`` [B, T],
+    mean_b [log Z_b(θ) − R_θ(y_b)] (lecture eq. 5), for a linear reward over fixed states."""
+    unary, transitions, start, end = linear_crf_terms(theta, states, tags)
+    log_z = log_partition(unary, transitions, start, end, lengths, allowed, pair_allowed)
+    score = sequence_score(tags_seq, unary, transitions, start, end, lengths)
+    return (log_z - score).mean()
+
+
+def linear_crf_hessian(
+    theta: torch.Tensor,
+    states: torch.Tensor,
+    tags_seq: torch.Tensor,
+    lengths: torch.Tensor,
+    tags: int,
+    allowed: torch.Tensor | None = None,
+    pair_allowed: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """[d, d] the exact Hessian of ``linear_crf_nll`` at θ: R_θ is linear in θ, so it is the
+    mean over rows of the covariance of the feature counts μ under p_θ (positive
+    semi-definite), by double autograd through the forward algorithm."""
+    from torch.func import hessian
+
+    def nll(flat: torch.Tensor) -> torch.Tensor:
+        return linear_crf_nll(flat, states, tags_seq, lengths, tags, allowed, pair_allowed)
+
+    return hessian(nll)(theta)
