@@ -101,9 +101,13 @@ def run_cell(pool: str, seed: int, args: argparse.Namespace) -> str:
     common = ["--seed", str(seed), *args.train_options.split()]
     em = cell / "em"
     if not (em / "eval" / "report.json").is_file():
+        # An interrupted EM run continues from its last saved iteration.
+        again = (
+            "--resume" if (em / "run" / "em" / "state.json").is_file() else "--overwrite-output-dir"
+        )
         train = [*seqil, "train", "--algo", "em_mixture", "--config", RECIPE,
                  "--family", family_file, *common, *args.em_options.split(),
-                 "--output-dir", str(em / "run"), "--overwrite-output-dir"]  # fmt: skip
+                 "--output-dir", str(em / "run"), again]  # fmt: skip
         if _run([train, _evaluate(seqil, em / "run", em / "eval", args)], log, args.threads):
             return f"{cell}: em FAILED, see {log}"
     mixture = json.loads((em / "run" / "mixture.json").read_text(encoding="utf-8"))
