@@ -28,7 +28,10 @@ def test_every_task_has_a_config_per_algorithm() -> None:
 def test_task_config_validates(path: Path, tmp_path: Path) -> None:
     """Each YAML parses into its learner's config with every field as the file writes it."""
     written = yaml.safe_load(path.read_text(encoding="utf-8"))
-    assert isinstance(written, dict) and written["task"] == path.parent.parent.name
+    folder = path.parent.parent.name
+    # The family recipes name the family's task: multitask, or pooled (unlabelled experts).
+    tasks = {"multitask", "pooled"} if folder == "multitask" else {folder}
+    assert isinstance(written, dict) and written["task"] in tasks
     config_class, _ = get_algorithm(path.stem)
     args = ["--output-dir", str(tmp_path)]
     config = parse_config(config_class, args, yaml_file=str(path))
