@@ -39,18 +39,22 @@ def _features(theta, states, row, seq, length, tags):
     return grad, float(score.detach())
 
 
+def _enumerate(theta, states, row, length, tags):
+    """(μ of every tag sequence of the row's length [N, d], their p_θ [N])."""
+    feats, scores = [], []
+    for seq in itertools.product(range(tags), repeat=length):
+        f, s = _features(theta, states, row, seq, length, tags)
+        feats.append(f)
+        scores.append(s)
+    return torch.stack(feats), torch.softmax(torch.tensor(scores, dtype=torch.float64), dim=0)
+
+
 def test_hessian_is_the_mean_feature_covariance_by_enumeration():
     states, lengths, gold, theta, tags = _setup()
     expected = torch.zeros(theta.shape[0], theta.shape[0], dtype=torch.float64)
     for row in range(states.shape[0]):
         length = int(lengths[row])
-        feats, scores = [], []
-        for seq in itertools.product(range(tags), repeat=length):
-            f, s = _features(theta, states, row, seq, length, tags)
-            feats.append(f)
-            scores.append(s)
-        weights = torch.softmax(torch.tensor(scores, dtype=torch.float64), dim=0)
-        mu = torch.stack(feats)
+        mu, weights = _enumerate(theta, states, row, length, tags)
         mean = (weights[:, None] * mu).sum(0)
         expected += (weights[:, None, None] * torch.einsum("ni,nj->nij", mu - mean, mu - mean)).sum(
             0
@@ -68,14 +72,9 @@ def test_nll_gradient_is_expected_minus_demonstrated_counts():
     expected = torch.zeros_like(theta)
     for row in range(states.shape[0]):
         length = int(lengths[row])
-        feats, scores = [], []
-        for seq in itertools.product(range(tags), repeat=length):
-            f, s = _features(theta, states, row, seq, length, tags)
-            feats.append(f)
-            scores.append(s)
-        weights = torch.softmax(torch.tensor(scores, dtype=torch.float64), dim=0)
+        mu, weights = _enumerate(theta, states, row, length, tags)
         demo, _ = _features(theta, states, row, gold[row, :length].tolist(), length, tags)
-        expected += (weights[:, None] * torch.stack(feats)).sum(0) - demo
+        expected += (weights[:, None] * mu).sum(0) - demo
     assert torch.allclose(grad, expected / states.shape[0], atol=1e-10)
 
 
