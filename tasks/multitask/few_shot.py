@@ -257,6 +257,57 @@ def _t_interval(values: list[float]) -> list[float]:
     return [float(sum(values) / len(values)), low, high]
 
 
+def _iqm(values: list[float]) -> dict[str, float] | None:
+    """The IQM over seeds with its stratified-bootstrap 95 % interval (rliable)."""
+    import numpy as np
+
+    from seqil.study.report import interval_estimates
+
+    if len(values) < 2:
+        return None
+    scores = np.asarray(values, dtype=float)[:, None]
+    return interval_estimates(scores, reps=2000, seed=0, per_task=True)["iqm"]
+
+
+#: The exposure-bias figures every adapted cell records (teacher-forced and free-running
+#: per-token error on the scored test sentences).
+ERRORS = ("tf_error", "fr_error", "error_gap")
+
+
+def anchors(args: argparse.Namespace, targets: Any, shots: list[int],
+            chosen: dict[str, list[str]]) -> dict[str, Any]:  # fmt: skip
+    """Each target's trivial policy (all-O tagging, the scrambled source copied:
+    ``seqil.study.baselines.TRIVIAL``) on the same test sentences the cells score, encoded
+    with the tokenizer of one adapted cell."""
+    from seqil.evaluation import load_policy
+    from seqil.mdp.batching import strip_reference
+    from seqil.study.baselines import TRIVIAL, score_outputs
+    from seqil.tasks import get_task
+
+    out, found = Path(args.output_dir), {}
+    for target in targets:
+        cells = [out / f"seed{seed}" / "adapt" / chosen["scratch"][0] / "scratch"
+                 / f"{target.name}-k{shots[0]}" for seed in range(args.seeds)]  # fmt: skip
+        cells = [c for c in cells if (c / "metrics.json").is_file()]
+        if not cells:
+            continue
+        _, tokenizer = load_policy(str(cells[0]))
+        task = get_task(target.task, **target.options)
+        raw = task.head(task.load(target.source, split=args.eval_split), args.max_test_examples)
+        encoded = task.encode(raw, tokenizer)
+        eos, pad = int(tokenizer.eos_token_id), int(tokenizer.pad_token_id)
+        references = [strip_reference(x, eos, pad) for x in encoded["labels"]]
+        sources = [strip_reference(x, eos, pad) for x in encoded["input_ids"]]
+        made = TRIVIAL[task.name]({"tokenizer": tokenizer}, references, sources)
+        if made is None:
+            continue
+        name, outputs = made
+        scores = score_outputs(task, tokenizer, raw, outputs, references)
+        found[target.name] = {"trivial": name, "trivial_score": scores[target.metric],
+                              "examples": len(raw)}  # fmt: skip
+    return found
+
+
 def build_report(args: argparse.Namespace, targets: Any, shots: list[int],
                  chosen: dict[str, list[str]]) -> dict[str, Any]:  # fmt: skip
     out = Path(args.output_dir)
@@ -265,18 +316,22 @@ def build_report(args: argparse.Namespace, targets: Any, shots: list[int],
         for method in METHODS:
             for tag in chosen[method]:
                 for k in shots:
-                    values = []
+                    values, errors = [], {name: [] for name in ERRORS}
                     for seed in range(args.seeds):
                         cell = out / f"seed{seed}" / "adapt" / tag / method / f"{target.name}-k{k}"
                         if (cell / "metrics.json").is_file():
                             metrics = json.loads((cell / "metrics.json").read_text("utf-8"))
                             values.append(metrics[f"{target.name}/{target.metric}"])
+                            for name in ERRORS:
+                                errors[name].append(metrics[name])
                     if values:
                         rows.append({"target": target.name, "metric": target.metric,
                                      "method": method, "setting": tag, "shots": k,
                                      "seeds": len(values), "score": _t_interval(values),
-                                     "values": values})  # fmt: skip
+                                     "iqm": _iqm(values), "values": values,
+                                     **{n: _t_interval(v) for n, v in errors.items()}})  # fmt: skip
     return {"passes": args.passes, "adapt": args.adapt, "chosen_from": args.choose_from,
+            "anchors": anchors(args, targets, shots, chosen),
             "chosen": chosen, "split": args.eval_split,
             "max_test_examples": args.max_test_examples, "rows": rows}  # fmt: skip
 
@@ -290,7 +345,7 @@ def to_markdown(report: dict[str, Any]) -> str:
         rows = [r for r in report["rows"] if r["target"] == target]
         shots = sorted({r["shots"] for r in rows})
         lines += [f"**{target}** ({rows[0]['metric']}, {report.get('split', 'test')}; "
-                  "mean [95 % t CI], seeds)", "",
+                  "mean [95 % t CI] · IQM, seeds; the IQM's bootstrap CI is in report.json)", "",
                   "| init | " + " | ".join(f"k = {k}" for k in shots) + " |",
                   "|---|" + "---|" * len(shots)]  # fmt: skip
         for method, tag in _lines(rows):
@@ -301,12 +356,33 @@ def to_markdown(report: dict[str, Any]) -> str:
                 ]
                 if hit:
                     mean, low, high = hit[0]["score"]
-                    cells.append(f"{mean:.3f} [{low:.3f}, {high:.3f}] ({hit[0]['seeds']})")
+                    iqm = hit[0].get("iqm")
+                    middle = f" · {iqm['point']:.3f}" if iqm else ""
+                    cells.append(f"{mean:.3f} [{low:.3f}, {high:.3f}]{middle} ({hit[0]['seeds']})")
                 else:
                     cells.append("–")
             lines.append(f"| {method} ({tag}) | " + " | ".join(cells) + " |")
+        anchor = report.get("anchors", {}).get(target)
+        if anchor:
+            trivial = anchor["trivial_score"]
+            lines += ["", f"The trivial policy ({anchor['trivial']}) on the same "
+                      f"{anchor['examples']} sentences: {trivial:.3f}."]  # fmt: skip
+        top = max(shots)
+        lines += ["", f"Exposure bias at k = {top} (per-token error, mean [95 % t CI] over "
+                  "seeds): teacher-forced, free-running, and the gap FR − TF.", "",
+                  "| init | TF error | FR error | FR − TF |", "|---|---|---|---|"]  # fmt: skip
+        for method, tag in _lines(rows):
+            hit = [r for r in rows if (r["method"], r["setting"], r["shots"]) == (method, tag, top)]
+            if hit and "error_gap" in hit[0]:
+                cells = [_with_interval(hit[0][name]) for name in ERRORS]
+                lines.append(f"| {method} ({tag}) | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
+
+
+def _with_interval(stat: list[float]) -> str:
+    mean, low, high = stat
+    return f"{mean:.3f} [{low:.3f}, {high:.3f}]"
 
 
 def _lines(rows: list[dict[str, Any]]) -> list[tuple[str, str]]:
