@@ -24,6 +24,8 @@ TOKENIZER_DIR = "tokenizer"
 
 MIXTURE_FILE = "mixture.json"
 """A mixture run's record (``em_mixture``): its cluster folders, priors and routing rule."""
+LIFELONG_FILE = "lifelong.json"
+"""A lifelong run's record (``elirl``): the task order, results matrix, BWT and FWT."""
 CONFIG_FILE = "config.seqil.json"
 #: A reward-learning run's reward model (safetensors; the lattice policy's too).
 REWARD_MODEL_FILE = "reward_model.safetensors"
@@ -82,7 +84,7 @@ def write_json_atomic(path: str | os.PathLike[str], payload: Any) -> None:
 
 # What an unfinished run leaves behind, each continued by ``--resume``: DAgger-style rounds
 # (``rounds/``), DRIL's ensemble (``ensemble/``) and Trainer checkpoints (``checkpoint-N``).
-PARTIAL_RUN_MARKS = ("rounds", "ensemble", "checkpoint-*")
+PARTIAL_RUN_MARKS = ("rounds", "ensemble", "checkpoint-*", "em", "elirl")
 
 
 def partial_run_state(out: Path) -> list[str]:

@@ -1,7 +1,8 @@
 """The learners, one module each in a folder per family — ``imitation`` (bc, dagger,
 scheduled sampling, AggreVaTe), ``rl`` (sequence-level RL), ``reward_learning`` (the talk's
 learnt-reward learners), ``irl`` (MaxEnt IRL, inverse soft-Q), ``lazy`` (knn, lwl),
-``multitask`` (joint, maml, fomaml, reptile, em_mixture) — on shared machinery kept apart here:
+``multitask`` (joint, maml, fomaml, reptile, em_mixture, elirl) — on shared machinery kept
+apart here:
 ``setup`` (config → task, model, data), ``trainer`` (the Trainer and how a run ends),
 ``losses``, ``data``, ``hooks``, ``collect``, ``rounds`` and ``features``; the roll-ins and
 masks they use live in ``seqil.mdp``.
@@ -51,11 +52,12 @@ ALGORITHMS: dict[str, tuple[str, str]] = {
     "fomaml": ("seqil.algorithms.multitask.fomaml", "FOMAMLConfig"),
     "reptile": ("seqil.algorithms.multitask.reptile", "ReptileConfig"),
     "em_mixture": ("seqil.algorithms.multitask.em_mixture", "EMMixtureConfig"),
+    "elirl": ("seqil.algorithms.multitask.elirl", "ELIRLConfig"),
 }
 
 #: The learners that train one policy over a task family (``seqil.tasks.family``): their
 #: recipes live in ``tasks/multitask/configs``, not in each task's folder.
-FAMILY_ALGORITHMS = frozenset({"joint", "maml", "fomaml", "reptile", "em_mixture"})
+FAMILY_ALGORITHMS = frozenset({"joint", "maml", "fomaml", "reptile", "em_mixture", "elirl"})
 
 
 def list_algorithms() -> list[str]:

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from seqil.errors import SeqilError
-from seqil.runs import MIXTURE_FILE
+from seqil.runs import LIFELONG_FILE, MIXTURE_FILE
 from seqil.tasks.family import MultiTask
 from seqil.tasks.pooled import ORIGIN_COLUMN
 
@@ -207,6 +207,12 @@ def run_evaluation(
     from seqil.evaluation.report import build_report, write_report
 
     started = time.perf_counter()
+    if (Path(model) / LIFELONG_FILE).is_file():
+        return _evaluate_lifelong(
+            model, task=task, data=data, dataset=dataset, split=split,
+            max_examples=max_examples, output=output, task_options=task_options,
+            started=started,
+        )  # fmt: skip
     if (Path(model) / MIXTURE_FILE).is_file():
         return _evaluate_mixture(
             model, task=task, data=data, dataset=dataset, split=split, beams=beams,
@@ -364,6 +370,44 @@ def _evaluate_mixture(
     report["seconds"] = time.perf_counter() - started
     if output:
         write_report(report, result.records, output)
+    return report
+
+
+def _evaluate_lifelong(
+    model: str, *, split: str, output: str | None, started: float, **load: Any
+) -> dict[str, Any]:
+    """An ``elirl`` run (or one of its comparisons): every task decoded on ``split`` by the
+    reward it ends with (ELIRL: L s^(t)), over the run's frozen encoder, the task's own tags."""
+    from seqil.evaluation.report import LIFELONG_REPORT_FORMAT, to_markdown
+    from seqil.mdp.lifelong import LifelongTasks, final_thetas, split_rows
+    from seqil.runs import write_json_atomic
+
+    record, thetas = final_thetas(model)
+    loaded = load_run_split(model, split=split, **load)
+    task, tokenizer = loaded.task, loaded.tokenizer
+    rows, references, own = split_rows(task, tokenizer, loaded.model, loaded.raw, loaded.encoded)
+    lattice = task.lattice(tokenizer)
+    tasks = LifelongTasks(list(task.origins), rows, rows, own, references, tuple(lattice.tag_ids),
+                          lattice.pair_allowed, task, tokenizer, record["metric"])  # fmt: skip
+    per_task: dict[str, dict[str, Any]] = {}
+    for name in record["order"]:
+        scores = tasks.score(thetas[name], name)
+        per_task[name] = {"examples": len(references[name]), **scores}
+    names = list(next(iter(per_task.values())).keys())
+    mean = {k: sum(float(r[k]) for r in per_task.values()) / len(per_task) for k in names}
+    report = {
+        "format": LIFELONG_REPORT_FORMAT, "model": str(model), "method": record["method"],
+        "split": split, "metric": record["metric"], "order": record["order"],
+        "tasks": per_task, "mean": mean, "training": {
+            k: record[k] for k in ("results", "baseline", "average_after", "bwt", "fwt")},
+        "seconds": time.perf_counter() - started,
+    }  # fmt: skip
+    if output:
+        out = Path(output)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "report.md.tmp").write_text(to_markdown(report), encoding="utf-8")
+        (out / "report.md.tmp").replace(out / "report.md")
+        write_json_atomic(out / "report.json", report)
     return report
 
 

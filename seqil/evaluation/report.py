@@ -36,6 +36,7 @@ from seqil.evaluation.evaluate import ExposureResult
 REPORT_FORMAT = "seqil.exposure_report"
 REPORT_VERSION = 1
 FAMILY_REPORT_FORMAT = "seqil.family_report"
+LIFELONG_REPORT_FORMAT = "seqil.lifelong_report"
 """A multitask run's report: one exposure report per task and the summary over them."""
 HEADLINE = ("tf_error", "fr_error", "error_gap", "tf_nll")
 
@@ -187,6 +188,27 @@ def family_markdown(report: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def lifelong_markdown(report: dict[str, Any]) -> str:
+    """A lifelong run's report for people: each task's policy (the Viterbi decode of the
+    reward it ends with) on the split, in arrival order, and the mean."""
+    metric = report["metric"]
+    lines = [
+        f"# Lifelong report: {report.get('model', 'run')}",
+        "",
+        f"Method `{report['method']}`, split `{report.get('split')}`, {len(report['order'])} "
+        f"tasks in arrival order; each decoded by the mode of its reward's CRF over its own tags.",
+        "",
+        f"| task | {metric} | token accuracy | examples |",
+        "|---|---|---|---|",
+    ]
+    for name in report["order"]:
+        row = report["tasks"][name]
+        lines.append(f"| {name} | {_fmt(row[metric])} | {_fmt(row.get('token_accuracy'))} | "
+                     f"{row['examples']} |")  # fmt: skip
+    lines.append(f"| **mean over tasks** | {_fmt(report['mean'][metric])} | | |")
+    return "\n".join(lines) + "\n"
+
+
 def write_family_report(report: dict[str, Any], out_dir: str | os.PathLike[str]) -> Path:
     """``report.md`` and ``report.json`` (last) of a multitask report in ``out_dir``."""
     from seqil.runs import write_json_atomic
@@ -204,6 +226,8 @@ def to_markdown(report: dict[str, Any]) -> str:
     """The report for people: headline figures, metrics per decode, accumulation table."""
     if report.get("format") == FAMILY_REPORT_FORMAT:
         return family_markdown(report)
+    if report.get("format") == LIFELONG_REPORT_FORMAT:
+        return lifelong_markdown(report)
     lines = [
         f"# Exposure-bias report: {report.get('model', 'policy')}",
         "",

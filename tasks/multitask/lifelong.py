@@ -1,0 +1,279 @@
+"""Lifelong IRL on WikiANN's seven entity-type tasks (issue 21 §2): ELIRL against
+independent MaxEnt IRL per task, sequential fine-tuning of one reward and the joint reward
+over the tasks seen, all on one frozen encoder per task order, 5 orders (seeds).
+
+Per seed the order of ``families/lifelong_ner.yaml``'s tasks is drawn from the seed (every
+method of a seed sees the same order). The first run of a seed trains the frozen encoder
+(BC, ``encoder_steps`` on the first task of the order); the others read it
+(``--model RUN/encoder --encoder-steps 0``), so every method of a seed has the same
+features, and each method's step count is the encoder's steps plus its own L-BFGS
+iterations.
+
+    # the basis size and sparsity, chosen on the validation split (one order)
+    python tasks/multitask/lifelong.py --seeds 1 --eval-split validation \\
+        --grid 2:0.1,3:0.1,5:0.1,3:0.01,3:1 --output-dir runs/lifelong-dev
+    # the comparison on the test split, ELIRL with the validation's choice
+    python tasks/multitask/lifelong.py --seeds 5 --choose-from runs/lifelong-dev/report.json \\
+        --output-dir runs/lifelong --export studies/results/multitask_lifelong
+
+Reported per method: the average metric over the tasks seen after each task (mean and 95 %
+t interval over the orders, IQM beside), the final average, BWT and FWT
+(``seqil.metrics.transfer``); the zero reward (every word O: span F1 0) is every task's
+trivial floor and FWT's b_j.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[2]
+FAMILY = "tasks/multitask/families/lifelong_ner.yaml"
+RECIPE = "tasks/multitask/configs/elirl.yaml"
+METHODS = {  # the report's rows: (elirl method, extra flags)
+    "elirl": ("elirl", []),
+    "elirl_reverse": ("elirl", ["--reverse-transfer", "true"]),
+    "independent": ("independent", []),
+    "sequential": ("sequential", []),
+    "joint": ("joint", []),
+}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=5, help="task orders (one per seed)")
+    parser.add_argument("--eval-split", default="test", help="the split every row is scored on")
+    parser.add_argument("--max-eval-examples", type=int, default=500,
+                        help="sentences per task scored")  # fmt: skip
+    parser.add_argument("--methods", default=",".join(METHODS),
+                        help=f"rows, of {', '.join(METHODS)}")  # fmt: skip
+    parser.add_argument("--grid", default=None,
+                        help="validation mode: elirl only, one run per k:mu setting")  # fmt: skip
+    parser.add_argument("--choose-from", default=None,
+                        help="a validation run's report.json: its best k:mu for elirl")  # fmt: skip
+    parser.add_argument("--basis-size", type=int, default=3)
+    parser.add_argument("--sparsity", type=float, default=0.1)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--output-dir", default="runs/lifelong")
+    parser.add_argument("--report-only", action="store_true")
+    parser.add_argument("--export", default=None, help="copy report, figure and records here")
+    return parser.parse_args(argv)
+
+
+def choose(report_file: str) -> tuple[int, float]:
+    """The (k, μ) of the best final average in a validation report."""
+    report = json.loads(Path(report_file).read_text(encoding="utf-8"))
+    if report.get("split") == "test":
+        raise SystemExit(f"--choose-from {report_file}: a test report; choose on validation")
+    best = max(report["rows"], key=lambda r: r["final_average"][0])
+    return int(best["basis_size"]), float(best["sparsity"])
+
+
+def run(name: str, flags: list[str], folder: Path, threads: int) -> None:
+    """One ``seqil train --algo elirl`` run (resumed where it stopped, skipped when done)."""
+    if (folder / "lifelong.json").is_file():
+        return
+    command = [
+        sys.executable,
+        "-m",
+        "seqil.cli.main",
+        "train",
+        "--algo",
+        "elirl",
+        "--config",
+        RECIPE,
+        *flags,
+        "--output-dir",
+        str(folder),
+        "--report-to",
+        "none",
+    ]
+    if (folder / "elirl" / "state.json").is_file():
+        command.append("--resume")
+    elif folder.exists():
+        shutil.rmtree(folder)  # a run that saved nothing: start it again
+    env = {"OMP_NUM_THREADS": str(threads), "PYTHONPATH": str(REPO)}
+    import os
+
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    with (folder.parent / f"{folder.name}.log").open("w") as log:
+        done = subprocess.run(command, cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
+                              env={**os.environ, **env}, check=False)  # fmt: skip
+    if done.returncode:
+        raise SystemExit(f"{name}: failed, see {folder.parent / f'{folder.name}.log'}")
+    print(f"{name}: done", flush=True)
+
+
+def settings(args: argparse.Namespace) -> dict[str, list[str]]:
+    """The rows to run: name → flags of ``seqil train --algo elirl``."""
+    common = ["--eval-split", args.eval_split, "--max-eval-examples", str(args.max_eval_examples)]
+    if args.grid:
+        rows = {}
+        for item in args.grid.split(","):
+            k, mu = item.split(":")
+            rows[f"elirl_k{int(k)}_mu{float(mu)}"] = [*common, "--basis-size", k,
+                                                      "--sparsity", mu]  # fmt: skip
+        return rows
+    k, mu = choose(args.choose_from) if args.choose_from else (args.basis_size, args.sparsity)
+    rows = {}
+    for name in args.methods.split(","):
+        method, extra = METHODS[name]
+        rows[name] = [*common, "--method", method, "--basis-size", str(k), "--sparsity",
+                      str(mu), *extra]  # fmt: skip
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    out = Path(args.output_dir)
+    rows = settings(args)
+    if not args.report_only:
+        for seed in range(args.seeds):
+            first = None
+            for name, flags in rows.items():
+                folder = out / f"seed{seed}" / name
+                seeded = [*flags, "--seed", str(seed)]
+                if first is not None:
+                    seeded += ["--model", str(first / "encoder"), "--encoder-steps", "0"]
+                run(f"seed {seed} {name}", seeded, folder, args.threads)
+                first = first or folder
+    report = build_report(args, rows)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    (out / "report.md").write_text(to_markdown(report), encoding="utf-8")
+    plot(report, out / "lifelong.png")
+    print(to_markdown(report))
+    if args.export:
+        export(out, Path(args.export), rows, args.seeds)
+    return 0
+
+
+# ---------------------------------------------------------------------------- report
+def _stat(values: list[float]) -> list[float]:
+    """[mean, low, high]: the 95 % t interval over orders (NaN bounds for one)."""
+    from seqil.study.report import t_interval
+
+    interval = t_interval(values)
+    low, high = interval if interval else (float("nan"), float("nan"))
+    return [float(sum(values) / len(values)), low, high]
+
+
+def _iqm(values: list[float]) -> float | None:
+    import numpy as np
+    from rliable import metrics
+
+    return float(metrics.aggregate_iqm(np.asarray(values)[:, None])) if len(values) > 1 else None
+
+
+def build_report(args: argparse.Namespace, rows: dict[str, list[str]]) -> dict[str, Any]:
+    out = Path(args.output_dir)
+    table = []
+    encoder_steps = None
+    for name in rows:
+        records = []
+        for seed in range(args.seeds):
+            path = out / f"seed{seed}" / name / "lifelong.json"
+            if path.is_file():
+                records.append(json.loads(path.read_text(encoding="utf-8")))
+        if not records:
+            continue
+        first = json.loads((out / "seed0" / next(iter(rows)) / "metrics.json").read_text())
+        encoder_steps = first["encoder_steps"]
+        config = json.loads((out / "seed0" / name / "config.seqil.json").read_text())
+        tasks = len(records[0]["order"])
+        curve = [[r["average_after"][t] for r in records] for t in range(tasks)]
+        steps = [encoder_steps + json.loads((out / f"seed{s}" / name / "metrics.json")
+                 .read_text())["lbfgs_iterations"] for s in range(len(records))]  # fmt: skip
+        table.append({
+            "name": name, "orders": len(records), "curve": [_stat(v) for v in curve],
+            "basis_size": config["basis_size"], "sparsity": config["sparsity"],
+            "curve_iqm": [_iqm(v) for v in curve],
+            "final_average": _stat(curve[-1]), "final_iqm": _iqm(curve[-1]),
+            "bwt": _stat([r["bwt"] for r in records]), "fwt": _stat([r["fwt"] for r in records]),
+            "steps": _stat(steps), "values": [r["average_after"] for r in records],
+            "orders_seen": [r["order"] for r in records],
+            "trivial": _stat([sum(r["baseline"]) / len(r["baseline"]) for r in records]),
+        })  # fmt: skip
+    return {"split": args.eval_split, "max_eval_examples": args.max_eval_examples,
+            "encoder_steps": encoder_steps, "rows": table}  # fmt: skip
+
+
+def _fmt(stat: list[float]) -> str:
+    mean, low, high = stat
+    if low != low:  # one order: no interval
+        return f"{mean:.3f}"
+    return f"{mean:.3f} [{low:.3f}, {high:.3f}]"
+
+
+def to_markdown(report: dict[str, Any]) -> str:
+    rows = report["rows"]
+    if not rows:
+        return "(no finished runs)\n"
+    tasks = len(rows[0]["curve"])
+    lines = [f"Span F1 ({report['split']}, {report['max_eval_examples']} sentences per task), "
+             "mean [95 % t CI] over task orders; IQM beside the final average.", "",
+             "| method | orders | final average | IQM | BWT | FWT | steps |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for row in rows:
+        iqm = "–" if row["final_iqm"] is None else f"{row['final_iqm']:.3f}"
+        lines.append(f"| {row['name']} | {row['orders']} | {_fmt(row['final_average'])} | "
+                     f"{iqm} | {_fmt(row['bwt'])} | {_fmt(row['fwt'])} | "
+                     f"{row['steps'][0]:.0f} |")  # fmt: skip
+    lines += ["", f"The zero reward (every word O) scores {rows[0]['trivial'][0]:.3f} on every "
+              "task: the trivial floor, and FWT's b_j.", "",
+              "Average over the tasks seen, after each task (mean over orders):", "",
+              "| method | " + " | ".join(f"t = {t + 1}" for t in range(tasks)) + " |",
+              "|---|" + "---|" * tasks]  # fmt: skip
+    for row in rows:
+        lines.append(f"| {row['name']} | " + " | ".join(f"{c[0]:.3f}" for c in row["curve"]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(report: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not report["rows"]:
+        return
+    fig, ax = plt.subplots(figsize=(5.6, 3.6))
+    for row in report["rows"]:
+        xs = list(range(1, len(row["curve"]) + 1))
+        means = [c[0] for c in row["curve"]]
+        ax.plot(xs, means, marker="o", label=row["name"])
+        lows, highs = [c[1] for c in row["curve"]], [c[2] for c in row["curve"]]
+        if all(v == v for v in lows):
+            ax.fill_between(xs, lows, highs, alpha=0.15)
+    ax.set_xlabel("tasks seen")
+    ax.set_ylabel(f"average span F1 over the tasks seen ({report['split']})")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def export(out: Path, target: Path, rows: dict[str, list[str]], seeds: int) -> None:
+    """Report, figure and each run's records (no weights) into ``target``."""
+    target.mkdir(parents=True, exist_ok=True)
+    for name in ("report.json", "report.md", "lifelong.png"):
+        shutil.copy2(out / name, target / name)
+    for seed in range(seeds):
+        for name in rows:
+            run_dir = out / f"seed{seed}" / name
+            if not (run_dir / "lifelong.json").is_file():
+                continue
+            dest = target / f"seed{seed}" / name
+            dest.mkdir(parents=True, exist_ok=True)
+            for record in ("lifelong.json", "metrics.json", "config.seqil.json"):
+                shutil.copy2(run_dir / record, dest / record)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,156 @@
+"""elirl: each task's MaxEnt fit and Hessian, and small real runs of the lifelong sequence
+and its comparisons on the embedded NER sample (three entity-type tasks)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from seqil.algorithms.multitask import elirl
+from seqil.cli.main import main
+from seqil.mdp.lifelong import LatticeData, task_coordinates
+from seqil.models import lattice as crf
+
+REPO = Path(__file__).resolve().parents[3]
+FAMILY = str(REPO / "tasks" / "multitask" / "families" / "lifelong_smoke.yaml")
+K, D = 4, 3
+
+
+def toy(rows: int = 6, steps: int = 4, seed: int = 0) -> LatticeData:
+    g = torch.Generator().manual_seed(seed)
+    own = torch.tensor([True, True, False, True])
+    allowed_tags = torch.nonzero(own).flatten()
+    tags = allowed_tags[torch.randint(len(allowed_tags), (rows, steps), generator=g)]
+    lengths = torch.randint(1, steps + 1, (rows,), generator=g)
+    allowed = own.view(1, 1, K).expand(rows, steps, K).clone()
+    return LatticeData(torch.randn(rows, steps, D, generator=g), lengths, tags, allowed)
+
+
+def test_the_fit_is_a_stationary_point_and_leaves_other_tags_alone():
+    data = toy()
+    mine = task_coordinates(data.allowed[0, 0], D)
+    theta, used = elirl.fit_reward(data, K, None, mine, ridge=0.1, steps=200)
+    assert 1 <= used <= 200
+    theta = theta.clone().requires_grad_(True)
+    nll = crf.linear_crf_nll(theta, data.states, data.tags, data.lengths, K, data.allowed)
+    objective = nll + 0.05 * ((theta * mine.float()) ** 2).sum()
+    (grad,) = torch.autograd.grad(objective, theta)
+    assert float(grad.abs().max()) < 1e-4  # convex: stationary means optimal
+    assert torch.all(theta.detach()[~mine] == 0)
+
+
+def test_the_hessian_in_chunks_is_the_whole_hessian():
+    data = toy(rows=7)
+    theta = torch.randn(crf.linear_crf_size(D, K), generator=torch.Generator().manual_seed(5))
+    whole = crf.linear_crf_hessian(theta.double(), data.states.double(), data.tags,
+                                   data.lengths, K, data.allowed)  # fmt: skip
+    chunked = elirl.hessian_of(theta, data, K, None, chunk=3)
+    assert torch.allclose(chunked, whole, atol=1e-10)
+    assert float(torch.linalg.eigvalsh(chunked).min()) > -1e-9  # a covariance: PSD
+
+
+# ---------------------------------------------------------------------- real runs
+COMMON = ["--family", FAMILY, "--max-train-examples", "30", "--max-eval-examples", "20",
+          "--d-model", "16", "--per-device-train-batch-size", "8", "--report-to", "none",
+          "--encoder-steps", "4", "--irl-steps", "15", "--hessian-examples", "16",
+          "--task-order", "family", "--seed", "0"]  # fmt: skip
+
+
+def _train(out: Path, *flags: str) -> dict:
+    assert main(["train", "--algo", "elirl", *COMMON, *flags, "--output-dir", str(out)]) == 0
+    return json.loads((out / "lifelong.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("elirl")
+    out = {"elirl": root / "elirl"}
+    _train(out["elirl"], "--basis-size", "2", "--sparsity", "0.01", "--reverse-transfer", "true")
+    for method in ("independent", "sequential", "joint"):
+        out[method] = root / method
+        _train(out[method], "--method", method)
+    out["exact"] = root / "exact"  # a basis wider than the tasks, no sparsity: L s^(t) = θ^(t)
+    _train(out["exact"], "--basis-size", "4", "--sparsity", "0")
+    return out
+
+
+def test_the_run_records_the_results_matrix_and_transfer(runs):
+    record = json.loads((runs["elirl"] / "lifelong.json").read_text())
+    assert record["order"] == ["person", "location", "person_location"]
+    results = record["results"]
+    assert len(results) == 3 and all(len(r) == 3 for r in results)
+    assert results[0][2] is None and all(v is not None for v in results[1] + results[2])
+    for row in results:
+        assert all(v is None or 0 <= v <= 1 for v in row)
+    assert record["average_after"][-1] == pytest.approx(sum(results[2]) / 3)
+    assert record["bwt"] == pytest.approx(((results[2][0] - results[0][0])
+                                           + (results[2][1] - results[1][1])) / 2)  # fmt: skip
+    metrics = json.loads((runs["elirl"] / "metrics.json").read_text())
+    assert metrics["train_steps"] == 4 + metrics["lbfgs_iterations"]
+    saved = json.loads((runs["elirl"] / "elirl" / "state.json").read_text())
+    assert saved["seen"] == 3 and saved["basis_tasks"] == record["order"]
+
+
+def test_independent_fits_never_forget_and_sequential_starts_as_they_do(runs):
+    independent = json.loads((runs["independent"] / "lifelong.json").read_text())
+    assert independent["bwt"] == 0.0
+    sequential = json.loads((runs["sequential"] / "lifelong.json").read_text())
+    assert sequential["results"][0][0] == independent["results"][0][0]  # one fit from zero
+    joint = json.loads((runs["joint"] / "lifelong.json").read_text())
+    assert joint["results"][0][0] == independent["results"][0][0]
+
+
+def test_an_exact_basis_reproduces_the_independent_fits(runs):
+    exact = json.loads((runs["exact"] / "lifelong.json").read_text())
+    independent = json.loads((runs["independent"] / "lifelong.json").read_text())
+    assert exact["results"] == independent["results"]  # FWT's mean code is the mean θ too
+
+
+def test_an_interrupted_sequence_resumes_at_its_next_task(runs, tmp_path, monkeypatch):
+    out = tmp_path / "resumed"
+    flags = ["--basis-size", "2", "--sparsity", "0.01", "--reverse-transfer", "true"]
+    real = elirl.learn_task
+    calls = []
+
+    def crash_on_the_third(config, tasks, state, name):
+        calls.append(name)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        real(config, tasks, state, name)
+
+    monkeypatch.setattr(elirl, "learn_task", crash_on_the_third)
+    # The CLI reports the interruption and exits non-zero; the first two tasks are saved.
+    assert main(["train", "--algo", "elirl", *COMMON, *flags, "--output-dir", str(out)]) != 0
+    assert json.loads((out / "elirl" / "state.json").read_text())["seen"] == 2
+    monkeypatch.setattr(elirl, "learn_task", real)
+    # Without --resume the partial run is refused, not overwritten.
+    assert main(["train", "--algo", "elirl", *COMMON, *flags, "--output-dir", str(out)]) != 0
+    resumed = _train(out, *flags, "--resume")
+    uninterrupted = json.loads((runs["elirl"] / "lifelong.json").read_text())
+    assert resumed["results"] == uninterrupted["results"]
+
+
+def test_seqil_evaluate_decodes_every_task_as_training_scored_it(runs, tmp_path):
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--model", str(runs["elirl"]), "--split", "validation",
+                 "--max-examples", "20", "--output", str(out)]) == 0  # fmt: skip
+    report = json.loads((out / "report.json").read_text())
+    record = json.loads((runs["elirl"] / "lifelong.json").read_text())
+    for j, name in enumerate(record["order"]):
+        assert report["tasks"][name]["span_f1"] == pytest.approx(record["results"][-1][j])
+    assert "Lifelong report" in (out / "report.md").read_text()
+
+
+def test_elirl_config_refuses_bad_values(tmp_path, capsys):
+    for flags, message in (
+        (["--method", "ewc"], "method must be one of"),
+        (["--basis-size", "0"], "basis_size must be >= 1"),
+        (["--basis-ridge", "0"], "basis_ridge must be > 0"),
+        (["--task-order", "person,location"], "task_order must name every"),
+    ):
+        code = main(["train", "--algo", "elirl", *COMMON, *flags,
+                     "--output-dir", str(tmp_path / "x")])  # fmt: skip
+        assert code != 0 and message in capsys.readouterr().err
