@@ -442,6 +442,9 @@ def train(config: ELIRLConfig) -> dict[str, Any]:
     encoder_dir = Path(config.output_dir) / ENCODER_DIR
     resuming = config.resume and (encoder_dir / "config.json").is_file()
     prepared = prepare(config, model_dir=str(encoder_dir) if resuming else None)
+    if prepared.task.lattice(prepared.tokenizer) is None:  # before any step is spent
+        raise SeqilError(f"elirl needs tasks whose outputs are a tag lattice (ner); the family's "
+                         f"members are {prepared.task.kind}")  # fmt: skip
     torch.manual_seed(config.seed)
     order = task_order(config, prepared.task.origins)
     if not resuming:

@@ -144,6 +144,18 @@ def test_seqil_evaluate_decodes_every_task_as_training_scored_it(runs, tmp_path)
     assert "Lifelong report" in (out / "report.md").read_text()
 
 
+def test_a_family_without_a_lattice_is_refused_before_training(tmp_path, capsys):
+    family = tmp_path / "descramble.yaml"
+    family.write_text(
+        "name: d\ntasks:\n  - {name: a, task: descramble}\n"
+        "  - {name: b, task: descramble, options: {max_source_length: 6}}\n"
+    )
+    flags = [f if f != FAMILY else str(family) for f in COMMON]
+    code = main(["train", "--algo", "elirl", *flags, "--output-dir", str(tmp_path / "x")])
+    assert code != 0 and "needs tasks whose outputs are a tag lattice" in capsys.readouterr().err
+    assert not (tmp_path / "x" / "encoder").exists()
+
+
 def test_elirl_config_refuses_bad_values(tmp_path, capsys):
     for flags, message in (
         (["--method", "ewc"], "method must be one of"),
