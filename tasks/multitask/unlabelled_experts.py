@@ -148,27 +148,68 @@ def _read(path: Path) -> dict[str, Any] | None:
 
 
 def trivial_scores(args: argparse.Namespace, pool: str) -> dict[str, float]:
-    """Each expert's trivial policy on its test rows: all-O tagging (span F1 0) or the
-    scrambled source copied (its token Kendall τ against the encoded reference)."""
+    """Each expert's trivial policy on its test rows (``seqil.study.baselines.TRIVIAL``:
+    all-O tagging, or the scrambled source copied), scored by the task's own metric."""
     from seqil.evaluation import load_run_split
     from seqil.mdp.batching import strip_reference
-    from seqil.metrics.ordering import kendall_tau
+    from seqil.study.baselines import TRIVIAL, score_outputs
+    from seqil.tasks.family import DEFAULT_METRICS
     from seqil.tasks.pooled import ORIGIN_COLUMN
 
     run = Path(args.output_dir) / pool / "seed0" / "pooled" / "run"
     if not (run / "metrics.json").is_file():
         return {}
     loaded = load_run_split(str(run), split="test", max_examples=args.max_test_examples)
-    origins = list(loaded.raw[ORIGIN_COLUMN])
-    if loaded.task.kind == "ner":
-        return dict.fromkeys(origins, 0.0)
-    eos, pad = loaded.tokenizer.eos_token_id, loaded.tokenizer.pad_token_id
-    out: dict[str, list[float]] = {}
-    for origin, row in zip(origins, loaded.encoded, strict=True):
-        source = strip_reference(row["input_ids"], eos, pad)
-        out.setdefault(origin, []).append(kendall_tau(source, strip_reference(row["labels"], eos,
-                                                                              pad)))  # fmt: skip
-    return {origin: float(sum(v) / len(v)) for origin, v in out.items()}
+    task, tokenizer, raw, encoded = loaded.task, loaded.tokenizer, loaded.raw, loaded.encoded
+    eos, pad = tokenizer.eos_token_id, tokenizer.pad_token_id
+    references = [strip_reference(x, eos, pad) for x in encoded["labels"]]
+    sources = [strip_reference(x, eos, pad) for x in encoded["input_ids"]]
+    made = TRIVIAL[task.kind]({"tokenizer": tokenizer}, references, sources)
+    if made is None:
+        return {}
+    outputs = made[1]
+    metric = DEFAULT_METRICS[task.kind]
+    origins = list(raw[ORIGIN_COLUMN])
+    out = {}
+    for origin in dict.fromkeys(origins):
+        mine = [i for i, o in enumerate(origins) if o == origin]
+        scores = score_outputs(task, tokenizer, raw.select(mine), [outputs[i] for i in mine],
+                               [references[i] for i in mine])  # fmt: skip
+        out[origin] = float(scores[metric])
+    return out
+
+
+def entity_rows(pool: str) -> list[bool] | None:
+    """For a tagging pool, whether each training demonstration (pool order) tags any entity:
+    an all-O demonstration is what either annotation scheme may produce, so only the others
+    can reveal their expert. None for other pools."""
+    from seqil.tasks import get_task
+
+    task = get_task("pooled", family=POOLS[pool])
+    if task.kind != "ner":
+        return None
+    raw = task.load(None, split="train")
+    return [any(tag != "O" for tag in target.split()) for target in raw["target"]]
+
+
+def informative_agreement(cell: Path, informative: list[bool]) -> dict[str, Any] | None:
+    """Purity and ARI of the training responsibilities on the demonstrations that tag an
+    entity, and how the all-O ones fell."""
+    from seqil.metrics.clustering import cluster_agreement
+
+    saved = _read(cell / "em" / "run" / "responsibilities.json")
+    if saved is None or len(saved["rows"]) != len(informative):
+        return None
+    rows = saved["rows"]
+    clusters = [max(range(len(r["z"])), key=r["z"].__getitem__) for r in rows]
+    keep = [i for i, flag in enumerate(informative) if flag]
+    out: dict[str, Any] = dict(cluster_agreement([clusters[i] for i in keep],
+                                                 [rows[i]["origin"] for i in keep]))  # fmt: skip
+    out["all_o_share"] = {o: sum(1 for r, f in zip(rows, informative, strict=True)
+                                 if r["origin"] == o and not f)
+                          / max(1, sum(1 for r in rows if r["origin"] == o))
+                          for o in dict.fromkeys(r["origin"] for r in rows)}  # fmt: skip
+    return out
 
 
 def collect(args: argparse.Namespace, pool: str) -> dict[str, Any]:
@@ -178,6 +219,7 @@ def collect(args: argparse.Namespace, pool: str) -> dict[str, Any]:
     family = load_family(POOLS[pool])
     metric = DEFAULT_METRICS[family.members[0].task]
     seeds: dict[int, dict[str, Any]] = {}
+    informative = entity_rows(pool)
     for seed in range(args.seeds):
         cell = Path(args.output_dir) / pool / f"seed{seed}"
         routed = _read(cell / "em" / "eval" / "report.json")
@@ -194,6 +236,8 @@ def collect(args: argparse.Namespace, pool: str) -> dict[str, Any]:
             "test_routing": routed["mixture"]["routing_agreement"],
             "steps": mixture["train_steps"], "iterations": len(mixture["log_likelihoods"]),
             "priors": mixture["priors"], "scores": {},
+            "train_entity_rows": None if informative is None
+            else informative_agreement(cell, informative),
             "pooled_errors": {"tf_error": pooled["errors"]["tf_error"],
                               "fr_error": pooled["errors"]["fr_error"]},
         }  # fmt: skip
@@ -253,6 +297,11 @@ def build_report(args: argparse.Namespace) -> dict[str, Any]:
             "test_purity": ci([s["test_routing"]["purity"] for s in seeds.values()]),
             "test_adjusted_rand": ci([s["test_routing"]["adjusted_rand"]
                                       for s in seeds.values()]),  # fmt: skip
+            "train_entity_purity": ci([s["train_entity_rows"]["purity"] for s in seeds.values()
+                                       if s.get("train_entity_rows")]),
+            "train_entity_adjusted_rand": ci([s["train_entity_rows"]["adjusted_rand"]
+                                              for s in seeds.values()
+                                              if s.get("train_entity_rows")]),
             "steps": ci([s["steps"] for s in seeds.values()]),
             "iterations": ci([s["iterations"] for s in seeds.values()]),
             "pooled_tf_error": ci([s["pooled_errors"]["tf_error"] for s in seeds.values()]),
@@ -279,7 +328,12 @@ def to_markdown(report: dict[str, Any]) -> str:
                   "| clustering | train (responsibilities) | test (routing) |", "|---|---|---|",
                   f"| purity | {_fmt(data['train_purity'])} | {_fmt(data['test_purity'])} |",
                   f"| adjusted Rand | {_fmt(data['train_adjusted_rand'])} | "
-                  f"{_fmt(data['test_adjusted_rand'])} |", "",
+                  f"{_fmt(data['test_adjusted_rand'])} |",
+                  *([f"| purity, demonstrations tagging an entity | "
+                     f"{_fmt(data['train_entity_purity'])} | |",
+                     f"| adjusted Rand, demonstrations tagging an entity | "
+                     f"{_fmt(data['train_entity_adjusted_rand'])} | |"]
+                    if data.get("train_entity_purity", {}).get("n") else []), "",
                   f"Steps per run: {_fmt(data['steps'])}; EM iterations {_fmt(data['iterations'])}."
                   f" Pooled BC errors: teacher-forced {_fmt(data['pooled_tf_error'])}, "
                   f"free-running {_fmt(data['pooled_fr_error'])}.", "",

@@ -191,13 +191,12 @@ def hessian_of(
     over chunks of rows (the double-autograd Hessian's memory grows with d × rows)."""
     n = len(data)
     total = torch.zeros(theta.shape[0], theta.shape[0], dtype=torch.float64)
-    pairs = None if pair_allowed is None else pair_allowed
     for begin in range(0, n, chunk):
         rows = slice(begin, min(begin + chunk, n))
         width = max(int(data.lengths[rows].max()), 1)
         part = crf.linear_crf_hessian(
             theta.double(), data.states[rows, :width].double(), data.tags[rows, :width],
-            data.lengths[rows], tags, data.allowed[rows, :width], pairs,
+            data.lengths[rows], tags, data.allowed[rows, :width], pair_allowed,
         )  # fmt: skip
         total += part * (rows.stop - rows.start) / n
     return (total + total.T) / 2
