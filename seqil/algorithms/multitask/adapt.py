@@ -204,22 +204,18 @@ def _fine_tune(prepared: Any, config: AdaptConfig, steps: int) -> None:
     import torch
 
     from seqil.algorithms.collect import collect
-    from seqil.algorithms.data import Collator
-    from seqil.algorithms.multitask.meta import bc_loss, named_params
+    from seqil.algorithms.multitask.meta import bc_steps
 
     model = prepared.model
-    loss_fn = bc_loss(model)
     model.train()
     parameters = [p for p in model.parameters() if p.requires_grad]
     if config.optimizer == "sgd":
         optimizer = torch.optim.SGD(parameters, lr=config.learning_rate)
     else:
         optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
-    collate = Collator(prepared.pad_id)
     rng = np.random.default_rng(config.seed)
     rounds = config.rounds if config.learner == "dagger" else 1
     per_round = [steps // rounds + (1 if r < steps % rounds else 0) for r in range(rounds)]
-    device = next(model.parameters()).device
     for r, round_steps in enumerate(per_round):
         if config.learner == "dagger":
             model.eval()
@@ -231,17 +227,8 @@ def _fine_tune(prepared: Any, config: AdaptConfig, steps: int) -> None:
         else:
             data, columns = prepared.train, ["input_ids", "labels"]
         rows = [{c: row[c] for c in columns} for row in data]
-        size = min(config.batch_size, len(rows))
-        order: list[int] = []
-        for _ in range(round_steps):
-            if len(order) < size:
-                order += rng.permutation(len(rows)).tolist()
-            chosen, order = order[:size], order[size:]
-            batch = {k: v.to(device) for k, v in collate([rows[i] for i in chosen]).items()}
-            loss = loss_fn(named_params(model), batch)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
+        bc_steps(model, optimizer, rows, round_steps, config.batch_size, prepared.pad_id,
+                 lambda n: rng.permutation(n).tolist())  # fmt: skip
 
 
 class _SavedConfig:

@@ -396,29 +396,15 @@ def load_state(config: ELIRLConfig, order: Sequence[str]) -> LifelongState | Non
 def train_encoder(prepared: Any, config: ELIRLConfig, rows: Sequence[dict[str, Any]]) -> int:
     """``encoder_steps`` BC steps (Adam) of ``prepared.model`` on ``rows``: the policy whose
     frozen encoder gives every task's features. Returns the steps taken."""
-    from tqdm.auto import tqdm
-
-    from seqil.algorithms.data import Collator
-    from seqil.algorithms.multitask.meta import bc_loss, named_params
+    from seqil.algorithms.multitask.meta import bc_steps
 
     model = prepared.model
     model.train()
-    loss_fn = bc_loss(model)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
-    collate = Collator(prepared.pad_id)
     generator = torch.Generator().manual_seed(config.seed)
-    device = next(model.parameters()).device
-    size = min(config.per_device_train_batch_size, len(rows))
-    order: list[int] = []
-    for _ in tqdm(range(config.encoder_steps), desc="BC encoder (first task)", leave=False):
-        if len(order) < size:
-            order += torch.randperm(len(rows), generator=generator).tolist()
-        chosen, order = order[:size], order[size:]
-        batch = {k: v.to(device) for k, v in collate([rows[i] for i in chosen]).items()}
-        loss = loss_fn(named_params(model), batch)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+    bc_steps(model, optimizer, rows, config.encoder_steps, config.per_device_train_batch_size,
+             prepared.pad_id, lambda n: torch.randperm(n, generator=generator).tolist(),
+             desc="BC encoder (first task)")  # fmt: skip
     model.eval()
     return config.encoder_steps
 

@@ -219,6 +219,37 @@ def bc_loss(model: torch.nn.Module) -> LossFn:
     return loss
 
 
+def bc_steps(
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    rows: Sequence[Mapping[str, Any]],
+    steps: int,
+    batch_size: int,
+    pad_id: int,
+    shuffle: Callable[[int], list[int]],
+    desc: str | None = None,
+) -> None:
+    """``steps`` optimizer steps of the BC loss on ``rows`` (encoded, with ``labels``), in
+    place: batches of ``batch_size`` (at most the rows), every row once per pass, each pass
+    in the order ``shuffle(n)`` gives (the caller's generator, so runs replay exactly)."""
+    from tqdm.auto import tqdm
+
+    loss_fn = bc_loss(model)
+    collate = Collator(pad_id)
+    device = next(model.parameters()).device
+    size = min(batch_size, len(rows))
+    order: list[int] = []
+    for _ in tqdm(range(steps), desc=desc, leave=False, disable=desc is None):
+        if len(order) < size:
+            order += shuffle(len(rows))
+        chosen, order = order[:size], order[size:]
+        batch = {k: v.to(device) for k, v in collate([rows[i] for i in chosen]).items()}
+        loss = loss_fn(named_params(model), batch)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+
 # ---------------------------------------------------------------------------- episodes
 
 
