@@ -373,14 +373,10 @@ def _evaluate_mixture(
     return report
 
 
-def _evaluate_lifelong(
-    model: str, *, split: str, output: str | None, started: float, **load: Any
-) -> dict[str, Any]:
-    """An ``elirl`` run (or one of its comparisons): every task decoded on ``split`` by the
-    reward it ends with (ELIRL: L s^(t)), over the run's frozen encoder, the task's own tags."""
-    from seqil.evaluation.report import LIFELONG_REPORT_FORMAT, to_markdown
+def load_lifelong_split(model: str, *, split: str, **load: Any) -> tuple[dict, dict, Any]:
+    """(the run's lifelong record, each task's final θ, the tasks of ``split`` on the
+    union lattice over the run's frozen encoder) of an ``elirl`` run folder."""
     from seqil.mdp.lifelong import LifelongTasks, final_thetas, split_rows
-    from seqil.runs import write_json_atomic
 
     record, thetas = final_thetas(model)
     loaded = load_run_split(model, split=split, **load)
@@ -389,10 +385,22 @@ def _evaluate_lifelong(
     lattice = task.lattice(tokenizer)
     tasks = LifelongTasks(list(task.origins), rows, rows, own, references, tuple(lattice.tag_ids),
                           lattice.pair_allowed, task, tokenizer, record["metric"])  # fmt: skip
+    return record, thetas, tasks
+
+
+def _evaluate_lifelong(
+    model: str, *, split: str, output: str | None, started: float, **load: Any
+) -> dict[str, Any]:
+    """An ``elirl`` run (or one of its comparisons): every task decoded on ``split`` by the
+    reward it ends with (ELIRL: L s^(t)), over the run's frozen encoder, the task's own tags."""
+    from seqil.evaluation.report import LIFELONG_REPORT_FORMAT, to_markdown
+    from seqil.runs import write_json_atomic
+
+    record, thetas, tasks = load_lifelong_split(model, split=split, **load)
     per_task: dict[str, dict[str, Any]] = {}
     for name in record["order"]:
         scores = tasks.score(thetas[name], name)
-        per_task[name] = {"examples": len(references[name]), **scores}
+        per_task[name] = {"examples": len(tasks.references[name]), **scores}
     names = list(next(iter(per_task.values())).keys())
     mean = {k: sum(float(r[k]) for r in per_task.values()) / len(per_task) for k in names}
     report = {

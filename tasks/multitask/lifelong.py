@@ -143,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
                 run(f"seed {seed} {name}", seeded, folder, args.threads)
                 first = first or folder
     report = build_report(args, rows)
+    if "independent" in rows and not args.grid:
+        report["broadest_task_control"] = broadest_task_control(args)
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     (out / "report.md").write_text(to_markdown(report), encoding="utf-8")
@@ -203,6 +205,40 @@ def build_report(args: argparse.Namespace, rows: dict[str, list[str]]) -> dict[s
             "encoder_steps": encoder_steps, "rows": table}  # fmt: skip
 
 
+BROADEST = "all"  # the task whose annotation tags every type
+
+
+def broadest_task_control(args: argparse.Namespace) -> dict[str, Any] | None:
+    """The control for a one-reward-serves-all reading: every task decoded, over its own
+    tags, with the independent fit of the all-types task (``BROADEST``) — a reward the
+    other tasks' masks restrict — against each task's own fit, per order (cached)."""
+    from seqil.evaluation import load_lifelong_split
+
+    out = Path(args.output_dir)
+    cache = out / "broadest_control.json"
+    done = json.loads(cache.read_text()) if cache.is_file() else {}
+    for seed in range(args.seeds):
+        run_dir = out / f"seed{seed}" / "independent"
+        if str(seed) in done or not (run_dir / "lifelong.json").is_file():
+            continue
+        record, thetas, tasks = load_lifelong_split(
+            str(run_dir), split=args.eval_split, max_examples=args.max_eval_examples
+        )
+        broad = {n: tasks.score(thetas[BROADEST], n)[record["metric"]] for n in record["order"]}
+        own = record["results"][-1]
+        done[str(seed)] = {"broadest": broad, "own": dict(zip(record["order"], own, strict=True))}
+        cache.write_text(json.dumps(done, indent=2) + "\n", encoding="utf-8")
+    if not done:
+        return None
+    means = {kind: [sum(d[kind].values()) / len(d[kind]) for d in done.values()]
+             for kind in ("broadest", "own")}  # fmt: skip
+    return {"orders": len(done), "broadest_average": _stat(means["broadest"]),
+            "own_average": _stat(means["own"]),
+            "difference": _stat([b - o for b, o in zip(means["broadest"], means["own"],
+                                                       strict=True)]),
+            "per_order": done}  # fmt: skip
+
+
 def _fmt(stat: list[float]) -> str:
     mean, low, high = stat
     if low != low:  # one order: no interval
@@ -224,6 +260,13 @@ def to_markdown(report: dict[str, Any]) -> str:
         lines.append(f"| {row['name']} | {row['orders']} | {_fmt(row['final_average'])} | "
                      f"{iqm} | {_fmt(row['bwt'])} | {_fmt(row['fwt'])} | "
                      f"{row['steps'][0]:.0f} |")  # fmt: skip
+    control = report.get("broadest_task_control")
+    if control:
+        lines += ["", f"Control ({control['orders']} orders): every task decoded with the "
+                  f"independent fit of the all-types task, over its own tags: average "
+                  f"{_fmt(control['broadest_average'])}, against each task's own fit "
+                  f"{_fmt(control['own_average'])}; paired difference "
+                  f"{_fmt(control['difference'])}."]  # fmt: skip
     lines += ["", f"The zero reward (every word O) scores {rows[0]['trivial'][0]:.3f} on every "
               "task: the trivial floor, and FWT's b_j.", "",
               "Average over the tasks seen, after each task (mean over orders):", "",
@@ -262,7 +305,9 @@ def plot(report: dict[str, Any], path: Path) -> None:
 def export(out: Path, target: Path, rows: dict[str, list[str]], seeds: int) -> None:
     """Report, figure and each run's records (no weights) into ``target``."""
     target.mkdir(parents=True, exist_ok=True)
-    for name in ("report.json", "report.md", "lifelong.png"):
+    for name in ("report.json", "report.md", "lifelong.png", "broadest_control.json"):
+        if not (out / name).is_file():
+            continue
         shutil.copy2(out / name, target / name)
     for seed in range(seeds):
         for name in rows:
