@@ -201,6 +201,13 @@ def build_report(args: argparse.Namespace, rows: dict[str, list[str]]) -> dict[s
             "orders_seen": [r["order"] for r in records],
             "trivial": _stat([sum(r["baseline"]) / len(r["baseline"]) for r in records]),
         })  # fmt: skip
+    by_name = {row["name"]: row for row in table}
+    reference = by_name.get("independent")
+    for row in table:  # the paired difference per order: same order, same encoder
+        if reference is not None and row["orders"] == reference["orders"]:
+            row["minus_independent"] = _stat([a[-1] - b[-1] for a, b in
+                                              zip(row["values"], reference["values"],
+                                                  strict=True)])  # fmt: skip
     return {"split": args.eval_split, "max_eval_examples": args.max_eval_examples,
             "encoder_steps": encoder_steps, "rows": table}  # fmt: skip
 
@@ -253,12 +260,13 @@ def to_markdown(report: dict[str, Any]) -> str:
     tasks = len(rows[0]["curve"])
     lines = [f"Span F1 ({report['split']}, {report['max_eval_examples']} sentences per task), "
              "mean [95 % t CI] over task orders; IQM beside the final average.", "",
-             "| method | orders | final average | IQM | BWT | FWT | steps |",
-             "|---|---|---|---|---|---|---|"]  # fmt: skip
+             "| method | orders | final average | IQM | − independent (paired) | BWT | FWT | "
+             "steps |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for row in rows:
         iqm = "–" if row["final_iqm"] is None else f"{row['final_iqm']:.3f}"
+        paired = _fmt(row["minus_independent"]) if "minus_independent" in row else "–"
         lines.append(f"| {row['name']} | {row['orders']} | {_fmt(row['final_average'])} | "
-                     f"{iqm} | {_fmt(row['bwt'])} | {_fmt(row['fwt'])} | "
+                     f"{iqm} | {paired} | {_fmt(row['bwt'])} | {_fmt(row['fwt'])} | "
                      f"{row['steps'][0]:.0f} |")  # fmt: skip
     control = report.get("broadest_task_control")
     if control:
