@@ -179,6 +179,7 @@ def lattice_rows(
     from seqil.models.crf_tagger import CRFTagger
 
     tagger = CRFTagger(encoder, lattice, vocab)
+    tagger.tag_index = tagger.tag_index.cpu()  # the labels are mapped on the host
     device = next(encoder.parameters()).device
     rows = list(zip(encoded["input_ids"], encoded["labels"], strict=True))
     if not rows:
@@ -200,9 +201,7 @@ def lattice_rows(
             h = torch.nn.functional.pad(h, (0, 0, 0, width - h.shape[1]))
         states.append(h)
         lengths.append(n.cpu().clamp(min=1))
-        tagger.tag_index = tagger.tag_index.cpu()
-        t = tagger.tags_of(labels, width)
-        tags.append(t)
+        tags.append(tagger.tags_of(labels, width))
     states_t, lengths_t, tags_t = torch.cat(states), torch.cat(lengths), torch.cat(tags)
     allowed = own.view(1, 1, -1).expand(states_t.shape[0], width, -1).clone()
     if lattice.start_allowed is not None:
@@ -226,6 +225,23 @@ def build_tasks(
                          metric)  # fmt: skip
 
 
+def decoding_theta(
+    method: str, name: str, *, thetas: dict[str, torch.Tensor], current: torch.Tensor | None,
+    basis: torch.Tensor | None, codes: dict[str, torch.Tensor],
+) -> torch.Tensor:  # fmt: skip
+    """[d] the reward a method decodes a task it has seen with: ELIRL's L s^(t), an
+    independent fit's own θ^(t), sequential / joint's one θ."""
+    if method in ("sequential", "joint"):
+        if current is None:
+            raise SeqilError(f"{method}: no reward fitted yet")
+        return current.float()
+    if method == "independent":
+        return thetas[name].float()
+    if basis is None:
+        raise SeqilError("elirl: no basis yet")
+    return (basis.double() @ codes[name].double()).float()
+
+
 def final_thetas(run_dir: str | Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """(the run's lifelong record, each task's final θ: the one it is decoded with)."""
     from safetensors.torch import load_file
@@ -238,14 +254,12 @@ def final_thetas(run_dir: str | Path) -> tuple[dict[str, Any], dict[str, torch.T
     record = json.loads((run / LIFELONG_FILE).read_text(encoding="utf-8"))
     saved = json.loads((run / record["state"]).read_text(encoding="utf-8"))
     tensors = load_file(str(run / STATE_DIR / saved["tensors"]))
-    method, out = record["method"], {}
-    for name in record["order"]:
-        if method in ("sequential", "joint"):
-            out[name] = tensors["current"].float()
-        elif method == "independent":
-            out[name] = tensors[f"theta/{name}"].float()
-        else:
-            out[name] = (tensors["L"] @ tensors[f"code/{name}"]).float()
+    codes = {k.partition("/")[2]: v for k, v in tensors.items() if k.startswith("code/")}
+    thetas = {k.partition("/")[2]: v for k, v in tensors.items() if k.startswith("theta/")}
+    out = {name: decoding_theta(record["method"], name, thetas=thetas,
+                                current=tensors.get("current"), basis=tensors.get("L"),
+                                codes=codes)
+           for name in record["order"]}  # fmt: skip
     return record, out
 
 
@@ -258,6 +272,7 @@ __all__ = [
     "build_tasks",
     "concatenate",
     "decode_tags",
+    "decoding_theta",
     "final_thetas",
     "lattice_rows",
     "split_rows",

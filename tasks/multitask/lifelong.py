@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -98,8 +99,6 @@ def run(name: str, flags: list[str], folder: Path, threads: int) -> None:
     elif folder.exists():
         shutil.rmtree(folder)  # a run that saved nothing: start it again
     env = {"OMP_NUM_THREADS": str(threads), "PYTHONPATH": str(REPO)}
-    import os
-
     folder.parent.mkdir(parents=True, exist_ok=True)
     with (folder.parent / f"{folder.name}.log").open("w") as log:
         done = subprocess.run(command, cwd=REPO, stdout=log, stderr=subprocess.STDOUT,

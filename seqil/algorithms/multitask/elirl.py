@@ -69,6 +69,7 @@ from seqil.mdp.lifelong import (
     LifelongTasks,
     build_tasks,
     concatenate,
+    decoding_theta,
 )  # fmt: skip
 from seqil.metrics.transfer import average_after, backward_transfer, forward_transfer
 from seqil.models import lattice as crf
@@ -238,22 +239,22 @@ class LifelongState:
 
 
 def policy_theta(method: str, state: LifelongState, name: str) -> torch.Tensor | None:
-    """The θ a learner decodes task ``name`` with now (None: it has nothing for it)."""
-    if method in ("sequential", "joint"):
-        return state.current
+    """The θ a learner decodes task ``name`` with now (None: it has nothing for it): a seen
+    task's by ``decoding_theta``; an unseen one (FWT) by the seen θs' mean (independent) or
+    L s̄, the seen codes' mean (elirl)."""
+    basis = state.basis
+    codes = {t.name: t.code for t in basis.tasks} if basis is not None else {}
+    seen = name in (codes if method == "elirl" else state.thetas)
+    if method in ("sequential", "joint") or seen:
+        matrix = None if basis is None else basis.basis
+        return decoding_theta(method, name, thetas=state.thetas, current=state.current,
+                              basis=matrix, codes=codes)  # fmt: skip
     if method == "independent":
-        if name in state.thetas:
-            return state.thetas[name]
         fits = list(state.thetas.values())
         return torch.stack(fits).mean(0) if fits else None
-    basis = state.basis
-    if basis is None or not basis.tasks:
+    if not codes:
         return None
-    index = {t.name: i for i, t in enumerate(basis.tasks)}
-    if name in index:
-        return eb.reconstructed(basis, index[name]).float()
-    mean_code = torch.stack([t.code for t in basis.tasks]).mean(0)
-    return (basis.basis @ mean_code).float()
+    return (basis.basis @ torch.stack(list(codes.values())).mean(0)).float()
 
 
 def learn_task(config: ELIRLConfig, tasks: LifelongTasks, state: LifelongState,
@@ -415,7 +416,6 @@ def train(config: ELIRLConfig) -> dict[str, Any]:
 
     from seqil.algorithms.setup import prepare
     from seqil.runs import (
-        CONFIG_FILE,
         LIFELONG_FILE,
         check_not_clobbering,
         save_run,
@@ -476,9 +476,7 @@ def train(config: ELIRLConfig) -> dict[str, Any]:
         "bwt": summary["bwt"], "fwt": summary["fwt"], "final": final,
         "train_steps": steps, "encoder_dir": ENCODER_DIR, "state": f"{STATE_DIR}/state.json",
     })  # fmt: skip
-    save_run(prepared, config.output_dir, metrics)
-    write_json_atomic(Path(config.output_dir) / CONFIG_FILE,
-                      json.loads(prepared.config.to_json_string()))  # fmt: skip
+    save_run(prepared, config.output_dir, metrics)  # the final config too; metrics.json last
     return metrics
 
 
