@@ -374,13 +374,30 @@ def _evaluate_mixture(
 
 
 def load_lifelong_split(model: str, *, split: str, **load: Any) -> tuple[dict, dict, Any]:
-    """(the run's lifelong record, each task's final θ, the tasks of ``split`` on the
-    union lattice over the run's frozen encoder) of an ``elirl`` run folder."""
-    from seqil.mdp.lifelong import LifelongTasks, final_thetas, split_rows
+    """(the run's lifelong record, each task's final θ, the tasks of ``split`` over the run's
+    frozen policy: on the union lattice, or — the sampled form — as feature counts with the
+    candidates drawn as training drew its evaluation split's) of an ``elirl`` run folder."""
+    from seqil.mdp.lifelong import (
+        LifelongTasks,
+        SampledTasks,
+        final_thetas,
+        split_counts,
+        split_rows,
+    )
 
     record, thetas = final_thetas(model)
     loaded = load_run_split(model, split=split, **load)
     task, tokenizer = loaded.task, loaded.tokenizer
+    if record.get("form", "lattice") == "sampled":
+        from seqil.algorithms.features import StateFeatures
+
+        features = StateFeatures(loaded.model, int(tokenizer.pad_token_id))
+        counts, references = split_counts(task, tokenizer, loaded.model, features, loaded.raw,
+                                          loaded.encoded, samples=int(record["candidates"]),
+                                          seed=int(record["candidate_seed"]))  # fmt: skip
+        tasks = SampledTasks(list(task.origins), counts, counts, references, task, tokenizer,
+                             record["metric"])  # fmt: skip
+        return record, thetas, tasks
     rows, references, own = split_rows(task, tokenizer, loaded.model, loaded.raw, loaded.encoded)
     lattice = task.lattice(tokenizer)
     tasks = LifelongTasks(list(task.origins), rows, rows, own, references, tuple(lattice.tag_ids),
@@ -405,6 +422,7 @@ def _evaluate_lifelong(
     mean = {k: sum(float(r[k]) for r in per_task.values()) / len(per_task) for k in names}
     report = {
         "format": LIFELONG_REPORT_FORMAT, "model": str(model), "method": record["method"],
+        "form": record.get("form", "lattice"),
         "split": split, "metric": record["metric"], "order": record["order"],
         "tasks": per_task, "mean": mean, "training": {
             k: record[k] for k in ("results", "baseline", "average_after", "bwt", "fwt")},

@@ -189,21 +189,26 @@ def family_markdown(report: dict[str, Any]) -> str:
 
 
 def lifelong_markdown(report: dict[str, Any]) -> str:
-    """A lifelong run's report for people: each task's policy (the Viterbi decode of the
-    reward it ends with) on the split, in arrival order, and the mean."""
+    """A lifelong run's report for people: each task's policy (the decode of the reward it
+    ends with: Viterbi on a lattice, the best candidate in the sampled form) on the split,
+    in arrival order, and the mean."""
     metric = report["metric"]
+    sampled = report.get("form") == "sampled"
+    decode = ("the candidate (the frozen policy's greedy output or a sample) of highest reward"
+              if sampled else "the mode of its reward's CRF over its own tags")  # fmt: skip
+    other = "exact_match" if sampled else "token_accuracy"
     lines = [
         f"# Lifelong report: {report.get('model', 'run')}",
         "",
         f"Method `{report['method']}`, split `{report.get('split')}`, {len(report['order'])} "
-        f"tasks in arrival order; each decoded by the mode of its reward's CRF over its own tags.",
+        f"tasks in arrival order; each decoded by {decode}.",
         "",
-        f"| task | {metric} | token accuracy | examples |",
+        f"| task | {metric} | {other.replace('_', ' ')} | examples |",
         "|---|---|---|---|",
     ]
     for name in report["order"]:
         row = report["tasks"][name]
-        lines.append(f"| {name} | {_fmt(row[metric])} | {_fmt(row.get('token_accuracy'))} | "
+        lines.append(f"| {name} | {_fmt(row[metric])} | {_fmt(row.get(other))} | "
                      f"{row['examples']} |")  # fmt: skip
     lines.append(f"| **mean over tasks** | {_fmt(report['mean'][metric])} | | |")
     return "\n".join(lines) + "\n"

@@ -2,12 +2,15 @@
 on a basis every task shares (Mendez, Shivkumar & Eaton 2018, "Lifelong Inverse
 Reinforcement Learning"; the survey seed; docs/design.md §4.17).
 
-The tasks are the members of a family of one tag lattice (NER: WikiANN restricted to
-entity-type subsets, ``tasks/multitask/families/lifelong_ner.yaml``), served as one pool
-(``seqil.tasks.pooled``) whose tag set is every member's tags. The order is the family's
-own or one drawn from the seed. Every task's reward is linear over ONE set of frozen
-features — the encoder states h_t of a policy trained by BC on the first task only
-(``encoder_steps``), or of ``--model`` — so that the tasks' parameters live in one space:
+The tasks are the members of a family of one task kind, served as one pool
+(``seqil.tasks.pooled``: one tokenizer; for NER one tag set, every member's tags): a tag
+lattice (NER: WikiANN restricted to entity-type subsets,
+``tasks/multitask/families/lifelong_ner.yaml``) or any other kind in the sampled form below
+(descrambling per corpus, ``tasks/multitask/families/lifelong_descramble.yaml``). The
+order is the family's own or one drawn from the seed. Every task's reward is linear over ONE
+set of frozen features — on the lattice the encoder states h_t of a policy trained by BC on
+the first task only (``encoder_steps``), or of ``--model`` — so that the tasks' parameters
+live in one space:
 
     r_θ(s_t, y_t) = W_{y_t} · h_t + b_{y_t} + A[y_{t−1}, y_t]   (start / end potentials too),
 
@@ -27,6 +30,28 @@ the other tags' coordinates. Per task t:
    ``reverse_transfer`` every earlier task is re-encoded against the new L;
 4. **the policy** — the soft-optimal policy of r = (L s^(t))ᵀφ is the CRF p_{Ls}; the task
    is decoded by its mode (Viterbi) over its own tags.
+
+**The sampled form** (a family without a lattice: descrambling). The same steps on
+R_θ(ζ) = θᵀμ(ζ), μ(ζ) = Σ_t [φ(s_t, a_t); 1] the counts of the frozen policy's pair features
+(``seqil.algorithms.features``: its decoder state and the action's output embedding) and the
+output's length, θ ∈ R^{2·d_model + 1}, every coordinate shared by every task:
+
+1. θ^(t) minimises the sampled MaxEnt NLL (guided cost learning's estimator of log Z,
+   ``seqil.algorithms.irl.maxent_irl.sampled_counts_nll``) over ``candidates`` samples per
+   source of the FROZEN policy as the proposal q, with each demonstration in its source's
+   sample set, + (ridge/2)‖θ‖², by the same L-BFGS. The proposal is fixed — drawn once,
+   before the first task — which makes the objective convex and a task's fit a pure
+   function of its demonstrations; the approximation it states is that p_θ is only seen
+   where the frozen policy puts samples (``reward_model/effective_samples`` is logged);
+2. H^(t) is that objective's exact Hessian, the feature counts' covariance under the
+   self-normalised importance weights (``sampled_counts_hessian``): the sampled estimate
+   of the MaxEnt Hessian Cov_{p_θ}[μ] — not a diagonal or Gauss–Newton approximation;
+3. as above;
+4. the policy: each source is decoded by the candidate of highest (L s^(t))ᵀμ among the
+   frozen policy's greedy output and its samples — the mode of p_{Ls} over the proposal's
+   support. This stands in for a policy trained by RL on that reward (two RL runs per task
+   per order do not fit this project's CPU budget); the zero reward decodes the greedy
+   output, so b_j is the frozen policy itself.
 
 ``method`` runs a comparison on the same features, fits and decoding instead:
 ``independent`` (each task's own θ^(t), no sharing), ``sequential`` (ONE θ fine-tuned task
@@ -51,7 +76,7 @@ from __future__ import annotations
 import json
 import math
 import random
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,16 +84,19 @@ from typing import Any
 import torch
 
 from seqil.algorithms.config import ImitationConfig
+from seqil.algorithms.irl.maxent_irl import sampled_counts_hessian, sampled_counts_nll
 from seqil.algorithms.multitask import elirl_basis as eb
 from seqil.errors import SeqilError
 from seqil.mdp.lifelong import (
     LIFELONG_FORMAT,
     METHODS,
     STATE_DIR,
+    CountsData,
     LatticeData,
     LifelongTasks,
+    SampledTasks,
+    build_sampled_tasks,
     build_tasks,
-    concatenate,
     decoding_theta,
 )  # fmt: skip
 from seqil.metrics.transfer import average_after, backward_transfer, forward_transfer
@@ -120,8 +148,17 @@ class ELIRLConfig(ImitationConfig):
                   "gives the features (0: --model's encoder as it is)"},
     )  # fmt: skip
     metric: str = field(
-        default="span_f1", metadata={"help": "the task metric of the results matrix"}
+        default="span_f1",
+        metadata={
+            "help": "the task metric of the results matrix (descrambling: token_kendall_tau)"
+        },
     )
+    candidates: int = field(
+        default=8,
+        metadata={"help": "the sampled form (no lattice): samples per source of the frozen "
+                  "policy — the proposal of log Z and, with its greedy output, the outputs a "
+                  "task's policy picks from"},
+    )  # fmt: skip
 
     def __post_init__(self) -> None:
         from seqil.algorithms.multitask.common import set_family_task
@@ -137,7 +174,7 @@ class ELIRLConfig(ImitationConfig):
             raise SeqilError(f"basis_ridge must be > 0, got {self.basis_ridge}")
         if not (math.isfinite(self.reward_ridge) and self.reward_ridge >= 0):
             raise SeqilError(f"reward_ridge must be >= 0, got {self.reward_ridge}")
-        for name in ("irl_steps", "hessian_examples"):
+        for name in ("irl_steps", "hessian_examples", "candidates"):
             if getattr(self, name) < 1:
                 raise SeqilError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.encoder_steps < 0:
@@ -150,20 +187,17 @@ class ELIRLConfig(ImitationConfig):
 
 
 # ---------------------------------------------------------------------- one task's fit
-def fit_reward(
-    data: LatticeData,
-    tags: int,
-    pair_allowed: torch.Tensor | None,
+def minimise(
+    nll: Callable[[torch.Tensor], torch.Tensor],
+    size: int,
     coordinates: torch.Tensor,
     ridge: float,
     steps: int,
     start: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, int]:
-    """(θ [d], iterations) minimising the mean CRF NLL of ``data`` + (ridge/2)‖θ ⊙ c‖² by
-    full-batch L-BFGS (strong-Wolfe line search) from ``start`` (zero when None). The
-    objective is convex in θ (log Z is convex, R_θ linear)."""
-    dim = data.states.shape[-1]
-    size = crf.linear_crf_size(dim, tags)
+    """(θ [size], iterations) minimising nll(θ) + (ridge/2)‖θ ⊙ c‖² by full-batch L-BFGS
+    (strong-Wolfe line search) from ``start`` (zero when None); both forms' NLLs are convex
+    in θ (a log-partition is convex, R_θ linear)."""
     theta = torch.zeros(size) if start is None else start.detach().float().clone()
     theta.requires_grad_(True)
     weight = coordinates.float()
@@ -173,15 +207,62 @@ def fit_reward(
 
     def closure() -> torch.Tensor:
         optimizer.zero_grad()
-        loss = crf.linear_crf_nll(theta, data.states, data.tags, data.lengths, tags,
-                                  data.allowed, pair_allowed)  # fmt: skip
-        loss = loss + 0.5 * ridge * ((theta * weight) ** 2).sum()
+        loss = nll(theta) + 0.5 * ridge * ((theta * weight) ** 2).sum()
         loss.backward()
         return loss
 
     optimizer.step(closure)
     iterations = int(optimizer.state[optimizer._params[0]].get("n_iter", steps))
     return theta.detach(), iterations
+
+
+def fit_reward(
+    data: LatticeData,
+    tags: int,
+    pair_allowed: torch.Tensor | None,
+    coordinates: torch.Tensor,
+    ridge: float,
+    steps: int,
+    start: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, int]:
+    """(θ [d], iterations): the lattice form's fit, the mean CRF NLL of ``data`` (exact)."""
+
+    def nll(theta: torch.Tensor) -> torch.Tensor:
+        return crf.linear_crf_nll(theta, data.states, data.tags, data.lengths, tags,
+                                  data.allowed, pair_allowed)  # fmt: skip
+
+    size = crf.linear_crf_size(data.states.shape[-1], tags)
+    return minimise(nll, size, coordinates, ridge, steps, start)
+
+
+def fit_counts(
+    data: CountsData, ridge: float, steps: int, start: torch.Tensor | None = None
+) -> tuple[torch.Tensor, int]:
+    """(θ [p], iterations): the sampled form's fit, ``sampled_counts_nll`` of ``data``."""
+
+    def nll(theta: torch.Tensor) -> torch.Tensor:
+        return sampled_counts_nll(theta, data.expert, data.samples, data.log_q,
+                                  data.expert_log_q).float()  # fmt: skip
+
+    size = int(data.expert.shape[-1])
+    return minimise(nll, size, torch.ones(size, dtype=torch.bool), ridge, steps, start)
+
+
+def fit_task(tasks: Any, data: Any, coordinates: torch.Tensor, ridge: float, steps: int,
+             start: torch.Tensor | None = None) -> tuple[torch.Tensor, int]:  # fmt: skip
+    """One fit of ``tasks``' form (lattice: exact CRF NLL; sampled: the sampled NLL)."""
+    if tasks.form == "lattice":
+        return fit_reward(data, tasks.tags, tasks.pair_allowed, coordinates, ridge, steps, start)
+    return fit_counts(data, ridge, steps, start)
+
+
+def task_hessian(tasks: Any, theta: torch.Tensor, data: Any) -> torch.Tensor:
+    """[d, d] H^(t) of ``tasks``' form: exact on the lattice (``hessian_of``), the sampled
+    NLL's own Hessian otherwise (``sampled_counts_hessian``)."""
+    if tasks.form == "lattice":
+        return hessian_of(theta, data, tasks.tags, tasks.pair_allowed)
+    return sampled_counts_hessian(theta, data.expert, data.samples, data.log_q,
+                                  data.expert_log_q)  # fmt: skip
 
 
 def hessian_of(
@@ -260,26 +341,24 @@ def policy_theta(method: str, state: LifelongState, name: str) -> torch.Tensor |
 def learn_task(config: ELIRLConfig, tasks: LifelongTasks, state: LifelongState,
                name: str) -> None:  # fmt: skip
     """Task ``name``'s turn: the method's fit(s) and (elirl) the basis update, in place."""
-    tags, pairs = tasks.tags, tasks.pair_allowed
     method = config.method
     if method == "joint":
         seen = state.order[: state.seen + 1]
-        data = concatenate([tasks.train[n] for n in seen])
         coordinates = torch.stack([tasks.coordinates(n) for n in seen]).any(0)
-        state.current, used = fit_reward(data, tags, pairs, coordinates, config.reward_ridge,
-                                         config.irl_steps)  # fmt: skip
+        state.current, used = fit_task(tasks, tasks.joined(seen), coordinates,
+                                       config.reward_ridge, config.irl_steps)  # fmt: skip
         state.iterations += used
         return
     start = state.current if method == "sequential" else None
-    theta, used = fit_reward(tasks.train[name], tags, pairs, tasks.coordinates(name),
-                             config.reward_ridge, config.irl_steps, start)  # fmt: skip
+    theta, used = fit_task(tasks, tasks.train[name], tasks.coordinates(name),
+                           config.reward_ridge, config.irl_steps, start)  # fmt: skip
     state.iterations += used
     if method == "sequential":
         state.current = theta
         return
     state.thetas[name] = theta
     if method == "elirl":
-        hessian = hessian_of(theta, tasks.train[name].head(config.hessian_examples), tags, pairs)
+        hessian = task_hessian(tasks, theta, tasks.train[name].head(config.hessian_examples))
         state.hessians[name] = hessian
         if state.basis is None:
             state.basis = eb.Basis.empty(theta.shape[0], config.basis_size, config.sparsity,
@@ -410,6 +489,28 @@ def train_encoder(prepared: Any, config: ELIRLConfig, rows: Sequence[dict[str, A
     return config.encoder_steps
 
 
+def candidate_seed(config: ELIRLConfig) -> int:
+    """The seed of the evaluation split's candidates (the training split's is ``seed``): in
+    ``lifelong.json``, so ``seqil evaluate`` draws the same candidates on the same rows."""
+    return int(config.seed) + 10_000
+
+
+def task_data(config: ELIRLConfig, prepared: Any) -> LifelongTasks | SampledTasks:
+    """Every task's training and evaluation data over the frozen policy: the lattice form
+    where the family's task has a tag lattice, else the sampled form (its counts and
+    candidates drawn here, once)."""
+    train, evaluation = (prepared.train_raw, prepared.train), (prepared.eval_raw, prepared.eval)
+    if prepared.task.lattice(prepared.tokenizer) is not None:
+        return build_tasks(prepared.task, prepared.tokenizer, prepared.model, train, evaluation,
+                           config.metric)  # fmt: skip
+    from seqil.algorithms.features import StateFeatures
+
+    features = StateFeatures(prepared.model, prepared.pad_id)
+    return build_sampled_tasks(prepared.task, prepared.tokenizer, prepared.model, features,
+                               train, evaluation, config.metric, samples=config.candidates,
+                               seed=config.seed, eval_seed=candidate_seed(config))  # fmt: skip
+
+
 def train(config: ELIRLConfig) -> dict[str, Any]:
     """Run the task sequence; save the state after each task; return the final summary."""
     from tqdm.auto import tqdm
@@ -427,9 +528,6 @@ def train(config: ELIRLConfig) -> dict[str, Any]:
     encoder_dir = Path(config.output_dir) / ENCODER_DIR
     resuming = config.resume and (encoder_dir / "config.json").is_file()
     prepared = prepare(config, model_dir=str(encoder_dir) if resuming else None)
-    if prepared.task.lattice(prepared.tokenizer) is None:  # before any step is spent
-        raise SeqilError(f"elirl needs tasks whose outputs are a tag lattice (ner); the family's "
-                         f"members are {prepared.task.kind}")  # fmt: skip
     torch.manual_seed(config.seed)
     order = task_order(config, prepared.task.origins)
     if not resuming:
@@ -442,12 +540,10 @@ def train(config: ELIRLConfig) -> dict[str, Any]:
         prepared.tokenizer.save_pretrained(encoder_dir)
     encoder_steps = config.encoder_steps
     prepared.model.eval().requires_grad_(False)
-    tasks = build_tasks(prepared.task, prepared.tokenizer, prepared.model,
-                        (prepared.train_raw, prepared.train), (prepared.eval_raw, prepared.eval),
-                        config.metric)  # fmt: skip
+    tasks = task_data(config, prepared)
     state = load_state(config, order) or LifelongState(order)
     if not state.baseline:
-        zero = torch.zeros(crf.linear_crf_size(tasks.state_dim, tasks.tags))
+        zero = torch.zeros(tasks.size)
         state.baseline = [tasks.score(zero, n)[config.metric] for n in order]
     bar = tqdm(total=len(order), initial=state.seen, desc=f"{config.method}: tasks")
     while state.seen < len(order):
@@ -469,8 +565,11 @@ def train(config: ELIRLConfig) -> dict[str, Any]:
     }  # fmt: skip
     for name in order:
         metrics.update({f"{name}/{k}": v for k, v in final[name].items()})
+    sampled = {"candidates": config.candidates, "candidate_seed": candidate_seed(config)}
     write_json_atomic(Path(config.output_dir) / LIFELONG_FILE, {
-        "format": LIFELONG_FORMAT, "method": config.method, "order": order,
+        "format": LIFELONG_FORMAT, "form": tasks.form, **(sampled if tasks.form == "sampled"
+                                                           else {}),
+        "method": config.method, "order": order,
         "metric": config.metric, "split": config.eval_split, "results": state.results,
         "baseline": state.baseline, "average_after": summary["average_after"],
         "bwt": summary["bwt"], "fwt": summary["fwt"], "final": final,
@@ -483,10 +582,16 @@ def train(config: ELIRLConfig) -> dict[str, Any]:
 __all__ = [
     "ELIRLConfig",
     "LifelongState",
+    "candidate_seed",
+    "fit_counts",
     "fit_reward",
+    "fit_task",
     "hessian_of",
     "learn_task",
+    "minimise",
     "policy_theta",
+    "task_data",
+    "task_hessian",
     "task_order",
     "train",
     "transfer_summary",

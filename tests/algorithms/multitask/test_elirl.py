@@ -1,5 +1,6 @@
 """elirl: each task's MaxEnt fit and Hessian, and small real runs of the lifelong sequence
-and its comparisons on the embedded NER sample (three entity-type tasks)."""
+and its comparisons on the embedded NER sample (three entity-type tasks) and, in the
+sampled form, on two descrambling tasks of the embedded sentences."""
 
 from __future__ import annotations
 
@@ -144,7 +145,60 @@ def test_seqil_evaluate_decodes_every_task_as_training_scored_it(runs, tmp_path)
     assert "Lifelong report" in (out / "report.md").read_text()
 
 
-def test_a_family_without_a_lattice_is_refused_before_training(tmp_path, capsys):
+# ---------------------------------------------------------------------- the sampled form
+@pytest.fixture(scope="module")
+def sampled_runs(tmp_path_factory) -> dict[str, Path]:
+    """Two descrambling tasks of the embedded sentences (no lattice): independent fits, and
+    ELIRL with a basis wider than the tasks and no sparsity."""
+    root = tmp_path_factory.mktemp("elirl_sampled")
+    family = root / "descramble.yaml"
+    family.write_text(
+        "name: d\ntasks:\n  - {name: long, task: descramble}\n"
+        "  - {name: short, task: descramble, options: {max_source_length: 6}}\n"
+    )
+    flags = [f if f != FAMILY else str(family) for f in COMMON]
+    flags += ["--metric", "token_kendall_tau", "--candidates", "4"]
+    out = {}
+    for name, extra in (("independent", ["--method", "independent"]),
+                        ("exact", ["--basis-size", "3", "--sparsity", "0"])):  # fmt: skip
+        out[name] = root / name
+        code = main(["train", "--algo", "elirl", *flags, *extra, "--output-dir", str(out[name])])
+        assert code == 0
+    return out
+
+
+def test_the_sampled_form_runs_the_sequence_on_descrambling(sampled_runs):
+    record = json.loads((sampled_runs["exact"] / "lifelong.json").read_text())
+    assert record["form"] == "sampled" and record["candidates"] == 4
+    assert record["metric"] == "token_kendall_tau" and record["order"] == ["long", "short"]
+    assert all(-1 <= v <= 1 for row in record["results"] for v in row if v is not None)
+    # b_j, the zero reward's decode, is the frozen policy's greedy output: a real score.
+    assert all(-1 <= b <= 1 for b in record["baseline"])
+    independent = json.loads((sampled_runs["independent"] / "lifelong.json").read_text())
+    assert independent["bwt"] == 0.0
+    # L s^(t) = θ^(t) when the basis is wider than the tasks and μ = 0 (the first k tasks'
+    # θ are L's columns): the same decodes as the independent fits.
+    for row, expected in zip(record["results"], independent["results"], strict=True):
+        assert [v is None for v in row] == [v is None for v in expected]
+        assert [v for v in row if v is not None] == pytest.approx(
+            [v for v in expected if v is not None], abs=1e-9)  # fmt: skip
+    saved = json.loads((sampled_runs["exact"] / "elirl" / "state.json").read_text())
+    assert saved["basis_tasks"] == ["long", "short"]
+
+
+def test_seqil_evaluate_redraws_the_candidates_training_scored(sampled_runs, tmp_path):
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--model", str(sampled_runs["exact"]), "--split", "validation",
+                 "--max-examples", "20", "--output", str(out)]) == 0  # fmt: skip
+    report = json.loads((out / "report.json").read_text())
+    record = json.loads((sampled_runs["exact"] / "lifelong.json").read_text())
+    assert report["form"] == "sampled"
+    for j, name in enumerate(record["order"]):
+        assert report["tasks"][name]["token_kendall_tau"] == pytest.approx(record["results"][-1][j])
+    assert "highest reward" in (out / "report.md").read_text()
+
+
+def test_the_sampled_form_names_the_metrics_it_can_score(tmp_path, capsys):
     family = tmp_path / "descramble.yaml"
     family.write_text(
         "name: d\ntasks:\n  - {name: a, task: descramble}\n"
@@ -152,8 +206,8 @@ def test_a_family_without_a_lattice_is_refused_before_training(tmp_path, capsys)
     )
     flags = [f if f != FAMILY else str(family) for f in COMMON]
     code = main(["train", "--algo", "elirl", *flags, "--output-dir", str(tmp_path / "x")])
-    assert code != 0 and "needs tasks whose outputs are a tag lattice" in capsys.readouterr().err
-    assert not (tmp_path / "x" / "encoder").exists()
+    err = capsys.readouterr().err
+    assert code != 0 and "metric must be one of" in err and "token_kendall_tau" in err
 
 
 def test_elirl_config_refuses_bad_values(tmp_path, capsys):
@@ -162,6 +216,7 @@ def test_elirl_config_refuses_bad_values(tmp_path, capsys):
         (["--basis-size", "0"], "basis_size must be >= 1"),
         (["--basis-ridge", "0"], "basis_ridge must be > 0"),
         (["--task-order", "person,location"], "task_order must name every"),
+        (["--candidates", "0"], "candidates must be >= 1"),
     ):
         code = main(["train", "--algo", "elirl", *COMMON, *flags,
                      "--output-dir", str(tmp_path / "x")])  # fmt: skip
