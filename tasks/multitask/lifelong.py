@@ -1,6 +1,8 @@
 """Lifelong IRL on WikiANN's seven entity-type tasks (issue 21 §2): ELIRL against
 independent MaxEnt IRL per task, sequential fine-tuning of one reward and the joint reward
-over the tasks seen, all on one frozen encoder per task order, 5 orders (seeds).
+over the tasks seen, all on one frozen encoder per task order, 5 orders (seeds). With
+``--recipe tasks/multitask/configs/elirl_descramble.yaml`` the same study runs the sampled
+form on three descrambling corpora (``families/lifelong_descramble.yaml``).
 
 Per seed the order of ``families/lifelong_ner.yaml``'s tasks is drawn from the seed (every
 method of a seed sees the same order). The first run of a seed trains the frozen encoder
@@ -16,10 +18,16 @@ iterations.
     python tasks/multitask/lifelong.py --seeds 5 --choose-from runs/lifelong-dev/report.json \\
         --output-dir runs/lifelong --export studies/results/multitask_lifelong
 
+    # the sampled form on descrambling: the same two steps, its own recipe
+    python tasks/multitask/lifelong.py --recipe tasks/multitask/configs/elirl_descramble.yaml \
+        --seeds 1 --eval-split validation --grid 1:0.01,2:0.001,2:0.01,2:0.1 \
+        --max-eval-examples 300 --output-dir runs/lifelong-descramble-dev
+
 Reported per method: the average metric over the tasks seen after each task (mean and 95 %
 t interval over the orders, IQM beside), the final average, BWT and FWT
-(``seqil.metrics.transfer``); the zero reward (every word O: span F1 0) is every task's
-trivial floor and FWT's b_j.
+(``seqil.metrics.transfer``) and FWT's b_j, the zero reward's decode: on the lattice every
+word O (span F1 0, the trivial floor); in the sampled form the frozen policy's greedy output,
+beside the trivial policy (the scrambled source copied).
 """
 
 from __future__ import annotations
@@ -45,8 +53,12 @@ METHODS = {  # the report's rows: (elirl method, extra flags)
 }
 
 
+METRIC_LABELS = {"span_f1": "Span F1", "token_kendall_tau": "Token Kendall τ"}
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--recipe", default=RECIPE, help="the elirl config (family and budget)")
     parser.add_argument("--seeds", type=int, default=5, help="task orders (one per seed)")
     parser.add_argument("--eval-split", default="test", help="the split every row is scored on")
     parser.add_argument("--max-eval-examples", type=int, default=500,
@@ -75,7 +87,7 @@ def choose(report_file: str) -> tuple[int, float]:
     return int(best["basis_size"]), float(best["sparsity"])
 
 
-def run(name: str, flags: list[str], folder: Path, threads: int) -> None:
+def run(name: str, flags: list[str], folder: Path, threads: int, recipe: str = RECIPE) -> None:
     """One ``seqil train --algo elirl`` run (resumed where it stopped, skipped when done)."""
     if (folder / "lifelong.json").is_file():
         return
@@ -87,7 +99,7 @@ def run(name: str, flags: list[str], folder: Path, threads: int) -> None:
         "--algo",
         "elirl",
         "--config",
-        RECIPE,
+        recipe,
         *flags,
         "--output-dir",
         str(folder),
@@ -139,11 +151,13 @@ def main(argv: list[str] | None = None) -> int:
                 seeded = [*flags, "--seed", str(seed)]
                 if first is not None:
                     seeded += ["--model", str(first / "encoder"), "--encoder-steps", "0"]
-                run(f"seed {seed} {name}", seeded, folder, args.threads)
+                run(f"seed {seed} {name}", seeded, folder, args.threads, args.recipe)
                 first = first or folder
     report = build_report(args, rows)
-    if "independent" in rows and not args.grid:
+    if "independent" in rows and not args.grid and report["form"] == "lattice":
         report["broadest_task_control"] = broadest_task_control(args)
+    if report["form"] == "sampled":
+        report["copied_source"] = copied_source_floor(args, next(iter(rows)))
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     (out / "report.md").write_text(to_markdown(report), encoding="utf-8")
@@ -207,8 +221,41 @@ def build_report(args: argparse.Namespace, rows: dict[str, list[str]]) -> dict[s
             row["minus_independent"] = _stat([a[-1] - b[-1] for a, b in
                                               zip(row["values"], reference["values"],
                                                   strict=True)])  # fmt: skip
+    some = out / "seed0" / next(iter(rows)) / "lifelong.json"
+    record = json.loads(some.read_text(encoding="utf-8")) if some.is_file() else {}
     return {"split": args.eval_split, "max_eval_examples": args.max_eval_examples,
+            "recipe": args.recipe, "form": record.get("form", "lattice"),
+            "metric": record.get("metric", "span_f1"), "order_tasks": record.get("order"),
             "encoder_steps": encoder_steps, "rows": table}  # fmt: skip
+
+
+def copied_source_floor(args: argparse.Namespace, row: str) -> dict[str, float]:
+    """Each task's trivial policy on the rows every method is scored on (the scrambled
+    source copied: ``seqil.study.baselines.TRIVIAL``), by the study's metric."""
+    from seqil.evaluation import load_run_split
+    from seqil.mdp.batching import strip_reference
+    from seqil.study.baselines import TRIVIAL, score_outputs
+    from seqil.tasks.pooled import ORIGIN_COLUMN
+
+    run_dir = Path(args.output_dir) / "seed0" / row
+    if not (run_dir / "lifelong.json").is_file():
+        return {}
+    metric = json.loads((run_dir / "lifelong.json").read_text(encoding="utf-8"))["metric"]
+    loaded = load_run_split(str(run_dir), split=args.eval_split,
+                            max_examples=args.max_eval_examples)  # fmt: skip
+    task, tokenizer, raw, encoded = loaded.task, loaded.tokenizer, loaded.raw, loaded.encoded
+    eos, pad = tokenizer.eos_token_id, tokenizer.pad_token_id
+    references = [strip_reference(x, eos, pad) for x in encoded["labels"]]
+    sources = [strip_reference(x, eos, pad) for x in encoded["input_ids"]]
+    _, outputs = TRIVIAL[task.kind]({"tokenizer": tokenizer}, references, sources)
+    origins = list(raw[ORIGIN_COLUMN])
+    out = {}
+    for origin in dict.fromkeys(origins):
+        mine = [i for i, o in enumerate(origins) if o == origin]
+        scores = score_outputs(task, tokenizer, raw.select(mine), [outputs[i] for i in mine],
+                               [references[i] for i in mine])  # fmt: skip
+        out[origin] = float(scores[metric])
+    return out
 
 
 BROADEST = "all"  # the task whose annotation tags every type
@@ -257,7 +304,9 @@ def to_markdown(report: dict[str, Any]) -> str:
     if not rows:
         return "(no finished runs)\n"
     tasks = len(rows[0]["curve"])
-    lines = [f"Span F1 ({report['split']}, {report['max_eval_examples']} sentences per task), "
+    label = METRIC_LABELS.get(report.get("metric", "span_f1"), report.get("metric"))
+    lines = [f"{label} ({report['split']}, {report['max_eval_examples']} "
+             "sentences per task), "
              "mean [95 % t CI] over task orders; IQM beside the final average.", "",
              "| method | orders | final average | IQM | − independent (paired) | BWT | FWT | "
              "steps |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
@@ -274,8 +323,18 @@ def to_markdown(report: dict[str, Any]) -> str:
                   f"{_fmt(control['broadest_average'])}, against each task's own fit "
                   f"{_fmt(control['own_average'])}; paired difference "
                   f"{_fmt(control['difference'])}."]  # fmt: skip
-    lines += ["", f"The zero reward (every word O) scores {rows[0]['trivial'][0]:.3f} on every "
-              "task: the trivial floor, and FWT's b_j.", "",
+    if report.get("form") == "sampled":
+        copied = report.get("copied_source") or {}
+        floor = (sum(copied.values()) / len(copied)) if copied else float("nan")
+        per = ", ".join(f"{k} {v:.3f}" for k, v in copied.items())
+        lines += ["", f"The zero reward decodes the frozen policy's greedy output (BC on the "
+                  f"order's first task): average {rows[0]['trivial'][0]:.3f}, FWT's b_j. "
+                  f"The trivial policy (the scrambled source copied): average {floor:.3f} "
+                  f"({per})."]  # fmt: skip
+    else:
+        lines += ["", f"The zero reward (every word O) scores {rows[0]['trivial'][0]:.3f} on "
+                  "every task: the trivial floor, and FWT's b_j."]  # fmt: skip
+    lines += ["",
               "Average over the tasks seen, after each task (mean over orders):", "",
               "| method | " + " | ".join(f"t = {t + 1}" for t in range(tasks)) + " |",
               "|---|" + "---|" * tasks]  # fmt: skip
@@ -301,7 +360,8 @@ def plot(report: dict[str, Any], path: Path) -> None:
         if all(v == v for v in lows):
             ax.fill_between(xs, lows, highs, alpha=0.15)
     ax.set_xlabel("tasks seen")
-    ax.set_ylabel(f"average span F1 over the tasks seen ({report['split']})")
+    label = METRIC_LABELS.get(report.get("metric", "span_f1"), report.get("metric"))
+    ax.set_ylabel(f"average {label[0].lower() + label[1:]} over the tasks seen ({report['split']})")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
