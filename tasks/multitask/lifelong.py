@@ -1,7 +1,7 @@
 """Lifelong IRL on WikiANN's seven entity-type tasks (issue 21 §2): ELIRL against
 independent MaxEnt IRL per task, sequential fine-tuning of one reward and the joint reward
 over the tasks seen, all on one frozen encoder per task order, 5 orders (seeds). With
-``--recipe tasks/multitask/configs/elirl_descramble.yaml`` the same study runs the sampled
+``--recipe tasks/multitask/configs/elirl.descramble.yaml`` the same study runs the sampled
 form on three descrambling corpora (``families/lifelong_descramble.yaml``).
 
 Per seed the order of ``families/lifelong_ner.yaml``'s tasks is drawn from the seed (every
@@ -19,7 +19,7 @@ iterations.
         --output-dir runs/lifelong --export studies/results/multitask_lifelong
 
     # the sampled form on descrambling: the same two steps, its own recipe
-    python tasks/multitask/lifelong.py --recipe tasks/multitask/configs/elirl_descramble.yaml \
+    python tasks/multitask/lifelong.py --recipe tasks/multitask/configs/elirl.descramble.yaml \
         --seeds 1 --eval-split validation --grid 1:0.01,2:0.001,2:0.01,2:0.1 \
         --max-eval-examples 300 --output-dir runs/lifelong-descramble-dev
 

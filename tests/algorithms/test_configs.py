@@ -20,22 +20,26 @@ def test_every_task_has_a_config_per_algorithm() -> None:
     for task in ("descramble", "ner", "summarize"):
         names = {p.stem for p in (REPO / "tasks" / task / "configs").glob("*.yaml")}
         assert set(list_algorithms()) - FAMILY_ALGORITHMS <= names, task
-    family = {p.stem for p in (REPO / "tasks" / "multitask" / "configs").glob("*.yaml")}
+    family = {
+        p.stem.split(".")[0] for p in (REPO / "tasks" / "multitask" / "configs").glob("*.yaml")
+    }
     assert family == set(FAMILY_ALGORITHMS)
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: f"{p.parent.parent.name}/{p.name}")
 def test_task_config_validates(path: Path, tmp_path: Path) -> None:
-    """Each YAML parses into its learner's config with every field as the file writes it."""
+    """Each YAML parses into its learner's config with every field as the file writes it
+    (``ALGO.yaml``, or ``ALGO.VARIANT.yaml`` for a second recipe of one learner)."""
     written = yaml.safe_load(path.read_text(encoding="utf-8"))
     folder = path.parent.parent.name
     # The family recipes name the family's task: multitask, or pooled (unlabelled experts).
     tasks = {"multitask", "pooled"} if folder == "multitask" else {folder}
     assert isinstance(written, dict) and written["task"] in tasks
-    config_class, _ = get_algorithm(path.stem)
+    algo = path.stem.split(".")[0]
+    config_class, _ = get_algorithm(algo)
     args = ["--output-dir", str(tmp_path)]
     config = parse_config(config_class, args, yaml_file=str(path))
-    assert config.algo == path.stem  # the learner's own default: no override sets it here
+    assert config.algo == algo  # the learner's own default: no override sets it here
     for key, value in written.items():
         parsed = getattr(config, key)
         assert (parsed.value if isinstance(parsed, Enum) else parsed) == value, key

@@ -1,7 +1,7 @@
 # Lifelong IRL in the sampled form (issue 21 §2, "elsewhere"): three descrambling tasks,
 # one per corpus — positive and negative film-review sentences (sentence polarity) and
 # OpenNMT's English news sentences — arriving one at a time (`seqil train --algo elirl
-# --config tasks/multitask/configs/elirl_descramble.yaml`). Sources of at most 9 tokens;
+# --config tasks/multitask/configs/elirl.descramble.yaml`). Sources of at most 9 tokens;
 # each task's demonstrations are the first 500 training sentences of its corpus.
 name: lifelong_descramble
 tasks:
