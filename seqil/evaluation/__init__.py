@@ -389,7 +389,7 @@ def load_lifelong_split(model: str, *, split: str, **load: Any) -> tuple[dict, d
     loaded = load_run_split(model, split=split, **load)
     task, tokenizer = loaded.task, loaded.tokenizer
     if record.get("form", "lattice") == "sampled":
-        from seqil.algorithms.features import StateFeatures
+        from seqil.models.features import StateFeatures
 
         features = StateFeatures(loaded.model, int(tokenizer.pad_token_id))
         counts, references = split_counts(task, tokenizer, loaded.model, features, loaded.raw,

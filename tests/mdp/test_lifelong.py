@@ -114,10 +114,10 @@ def test_counts_rows_sum_the_frozen_features_over_allowed_outputs():
     """Each row's counts are Σ_t [φ(s_t, a_t); 1] of StateFeatures along its actions, the
     samples are permutations of the source (the bag mask), log q is the masked policy's, and
     the same seed draws the same samples."""
-    from seqil.algorithms.features import StateFeatures
     from seqil.mdp.actions import TaskActions
     from seqil.mdp.batching import pad_batch
     from seqil.models import build_default_model
+    from seqil.models.features import StateFeatures
     from seqil.tasks import get_task
 
     task = get_task("descramble", max_source_length=8, max_target_length=8)

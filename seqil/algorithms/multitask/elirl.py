@@ -37,7 +37,7 @@ R_θ(ζ) = θᵀμ(ζ), μ(ζ) = Σ_t [φ(s_t, a_t); 1] the counts of the frozen
 output's length, θ ∈ R^{2·d_model + 1}, every coordinate shared by every task:
 
 1. θ^(t) minimises the sampled MaxEnt NLL (guided cost learning's estimator of log Z,
-   ``seqil.algorithms.irl.maxent_irl.sampled_counts_nll``) over ``candidates`` samples per
+   ``seqil.models.maxent.sampled_counts_nll``) over ``candidates`` samples per
    source of the FROZEN policy as the proposal q, with each demonstration in its source's
    sample set, + (ridge/2)‖θ‖², by the same L-BFGS. The proposal is fixed — drawn once,
    before the first task — which makes the objective convex and a task's fit a pure
@@ -84,7 +84,6 @@ from typing import Any
 import torch
 
 from seqil.algorithms.config import ImitationConfig
-from seqil.algorithms.irl.maxent_irl import sampled_counts_hessian, sampled_counts_nll
 from seqil.algorithms.multitask import elirl_basis as eb
 from seqil.errors import SeqilError
 from seqil.mdp.lifelong import (
@@ -101,6 +100,7 @@ from seqil.mdp.lifelong import (
 )  # fmt: skip
 from seqil.metrics.transfer import average_after, backward_transfer, forward_transfer
 from seqil.models import lattice as crf
+from seqil.models.maxent import sampled_counts_hessian, sampled_counts_nll
 
 ENCODER_DIR = "encoder"
 
@@ -503,7 +503,7 @@ def task_data(config: ELIRLConfig, prepared: Any) -> LifelongTasks | SampledTask
     if prepared.task.lattice(prepared.tokenizer) is not None:
         return build_tasks(prepared.task, prepared.tokenizer, prepared.model, train, evaluation,
                            config.metric)  # fmt: skip
-    from seqil.algorithms.features import StateFeatures
+    from seqil.models.features import StateFeatures
 
     features = StateFeatures(prepared.model, prepared.pad_id)
     return build_sampled_tasks(prepared.task, prepared.tokenizer, prepared.model, features,
