@@ -1,5 +1,6 @@
 # elirl in the sampled form over three descrambling corpora (issue 21 §2): one frozen policy
-# (BC, 500 steps on the first task of the order) gives the pair features φ(s, a) and the
+# (BC, 2,000 steps on the first task of the order: at 500 its greedy output was below the
+# copied source on average, validation split) gives the pair features φ(s, a) and the
 # proposal; per task a sampled MaxEnt IRL fit over 8 samples per source (100 L-BFGS
 # iterations) and that objective's exact Hessian on 256 demonstrations, a k = 2 basis,
 # μ = 0.1; each source decoded by the candidate (greedy output or a sample) of highest
@@ -17,5 +18,5 @@ reverse_transfer: false
 irl_steps: 100
 reward_ridge: 0.01
 hessian_examples: 256
-encoder_steps: 500
+encoder_steps: 2000
 max_eval_examples: 300
