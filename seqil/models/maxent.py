@@ -21,6 +21,12 @@ def sampled_log_partition(log_w: torch.Tensor) -> torch.Tensor:
     return torch.logsumexp(log_w, dim=1) - math.log(log_w.shape[1])
 
 
+def effective_sample_size(log_w: torch.Tensor) -> torch.Tensor:
+    """[B] (Σ w)² / Σ w² of each source's weights, in [1, k]."""
+    w = torch.softmax(log_w, dim=1)
+    return 1.0 / (w * w).sum(dim=1)
+
+
 def counts_log_weights(
     theta: torch.Tensor, expert: torch.Tensor, samples: torch.Tensor, log_q: torch.Tensor,
     expert_log_q: torch.Tensor,
@@ -70,6 +76,7 @@ def sampled_counts_hessian(
 
 __all__ = [
     "counts_log_weights",
+    "effective_sample_size",
     "sampled_counts_hessian",
     "sampled_counts_nll",
     "sampled_log_partition",

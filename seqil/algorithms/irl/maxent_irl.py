@@ -60,7 +60,7 @@ from seqil.errors import SeqilError
 from seqil.models import lattice as crf
 from seqil.models.crf_tagger import ENCODER_PREFIX, CRFTagger, decode_all
 from seqil.models.lattice import TagLattice
-from seqil.models.maxent import sampled_log_partition
+from seqil.models.maxent import effective_sample_size, sampled_log_partition
 
 ESTIMATORS = ("auto", "exact", "sampled")
 REWARD_HEADS = ("linear", "mlp")
@@ -135,12 +135,6 @@ def importance_log_weights(
             "exact estimator"
         )
     return log_w
-
-
-def effective_sample_size(log_w: torch.Tensor) -> torch.Tensor:
-    """[B] (Σ w)² / Σ w² of each source's weights, in [1, k]."""
-    w = torch.softmax(log_w, dim=1)
-    return 1.0 / (w * w).sum(dim=1)
 
 
 def entropy_regularised(

@@ -42,7 +42,8 @@ output's length, θ ∈ R^{2·d_model + 1}, every coordinate shared by every tas
    sample set, + (ridge/2)‖θ‖², by the same L-BFGS. The proposal is fixed — drawn once,
    before the first task — which makes the objective convex and a task's fit a pure
    function of its demonstrations; the approximation it states is that p_θ is only seen
-   where the frozen policy puts samples (``reward_model/effective_samples`` is logged);
+   where the frozen policy puts samples (each fit's mean effective sample size of its
+   weights, in [1, k + 1], is recorded: ``effective_samples`` in ``lifelong.json``);
 2. H^(t) is that objective's exact Hessian, the feature counts' covariance under the
    self-normalised importance weights (``sampled_counts_hessian``): the sampled estimate
    of the MaxEnt Hessian Cov_{p_θ}[μ] — not a diagonal or Gauss–Newton approximation;
@@ -100,7 +101,12 @@ from seqil.mdp.lifelong import (
 )  # fmt: skip
 from seqil.metrics.transfer import average_after, backward_transfer, forward_transfer
 from seqil.models import lattice as crf
-from seqil.models.maxent import sampled_counts_hessian, sampled_counts_nll
+from seqil.models.maxent import (
+    counts_log_weights,
+    effective_sample_size,
+    sampled_counts_hessian,
+    sampled_counts_nll,
+)
 
 ENCODER_DIR = "encoder"
 
@@ -313,6 +319,7 @@ class LifelongState:
     scores: list[dict[str, dict[str, float]]] = field(default_factory=list)
     baseline: list[float] = field(default_factory=list)
     iterations: int = 0
+    effective_samples: dict[str, float] = field(default_factory=dict)  # the sampled form
 
     @property
     def seen(self) -> int:
@@ -357,6 +364,11 @@ def learn_task(config: ELIRLConfig, tasks: LifelongTasks, state: LifelongState,
         state.current = theta
         return
     state.thetas[name] = theta
+    if tasks.form == "sampled":  # how far the fixed proposal carries this fit
+        data = tasks.train[name]
+        _, log_w = counts_log_weights(theta, data.expert, data.samples, data.log_q,
+                                      data.expert_log_q)  # fmt: skip
+        state.effective_samples[name] = float(effective_sample_size(log_w).mean())
     if method == "elirl":
         hessian = task_hessian(tasks, theta, tasks.train[name].head(config.hessian_examples))
         state.hessians[name] = hessian
@@ -428,6 +440,7 @@ def save_state(config: ELIRLConfig, state: LifelongState, steps: int) -> None:
         "format": LIFELONG_FORMAT, "method": config.method, "order": state.order,
         "seen": state.seen, "tensors": name, "results": state.results, "scores": state.scores,
         "baseline": state.baseline, "iterations": state.iterations, "train_steps": steps,
+        "effective_samples": state.effective_samples,
         "basis_tasks": [t.name for t in state.basis.tasks] if state.basis else [],
     })  # fmt: skip
     for old in folder.glob("state.task*.safetensors"):
@@ -454,6 +467,7 @@ def load_state(config: ELIRLConfig, order: Sequence[str]) -> LifelongState | Non
     state = LifelongState(
         list(saved["order"]), results=saved["results"], scores=saved["scores"],
         baseline=saved["baseline"], iterations=int(saved["iterations"]),
+        effective_samples=dict(saved.get("effective_samples", {})),
     )  # fmt: skip
     for key, value in tensors.items():
         kind, _, name = key.partition("/")
@@ -565,7 +579,8 @@ def train(config: ELIRLConfig) -> dict[str, Any]:
     }  # fmt: skip
     for name in order:
         metrics.update({f"{name}/{k}": v for k, v in final[name].items()})
-    sampled = {"candidates": config.candidates, "candidate_seed": candidate_seed(config)}
+    sampled = {"candidates": config.candidates, "candidate_seed": candidate_seed(config),
+               "effective_samples": state.effective_samples}  # fmt: skip
     write_json_atomic(Path(config.output_dir) / LIFELONG_FILE, {
         "format": LIFELONG_FORMAT, "form": tasks.form, **(sampled if tasks.form == "sampled"
                                                            else {}),

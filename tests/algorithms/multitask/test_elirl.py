@@ -170,6 +170,9 @@ def sampled_runs(tmp_path_factory) -> dict[str, Path]:
 def test_the_sampled_form_runs_the_sequence_on_descrambling(sampled_runs):
     record = json.loads((sampled_runs["exact"] / "lifelong.json").read_text())
     assert record["form"] == "sampled" and record["candidates"] == 4
+    # How far the fixed proposal carries each fit: a mean ESS over k + 1 = 5 weights.
+    assert set(record["effective_samples"]) == {"long", "short"}
+    assert all(1.0 <= e <= 5.0 for e in record["effective_samples"].values())
     assert record["metric"] == "token_kendall_tau" and record["order"] == ["long", "short"]
     assert all(-1 <= v <= 1 for row in record["results"] for v in row if v is not None)
     # b_j, the zero reward's decode, is the frozen policy's greedy output: a real score.
