@@ -266,10 +266,11 @@ def build_report(args: argparse.Namespace) -> dict[str, Any]:
     def ci(values: list[float]) -> dict[str, Any]:
         values = [v for v in values if v is not None]
         if not values:
-            return {"mean": None, "low": None, "high": None, "n": 0}
+            return {"mean": None, "low": None, "high": None, "n": 0, "iqm": None}
         interval = t_interval(values)
         low, high = interval if interval else (None, None)
-        return {"mean": sum(values) / len(values), "low": low, "high": high, "n": len(values)}
+        return {"mean": sum(values) / len(values), "low": low, "high": high, "n": len(values),
+                "iqm": _iqm(values)}  # fmt: skip
 
     pools = {}
     for pool in args.pools.split(","):
@@ -312,6 +313,14 @@ def build_report(args: argparse.Namespace) -> dict[str, Any]:
             "pools": pools}  # fmt: skip
 
 
+def _iqm(values: list[float]) -> float | None:
+    """The interquartile mean over seeds (rliable); None below 2 values."""
+    import numpy as np
+    from rliable import metrics
+
+    return float(metrics.aggregate_iqm(np.asarray(values)[:, None])) if len(values) > 1 else None
+
+
 def _fmt(entry: dict[str, Any] | None) -> str:
     if not entry or entry.get("mean") is None:
         return "–"
@@ -348,6 +357,23 @@ def to_markdown(report: dict[str, Any]) -> str:
                 f"{_fmt(rows['labelled'])} | {_fmt(rows['own_minus_pooled'])} | "
                 f"{_fmt(rows['routed_minus_pooled'])} |"
             )
+        lines += ["", "IQM over seeds (rliable):", "",
+                  "| expert | pooled BC | EM own cluster | EM routed | labelled BC | own − pooled "
+                  "| routed − pooled |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for name, rows in data["experts"].items():
+            cells = [
+                rows[k].get("iqm")
+                for k in (
+                    "pooled",
+                    "em_own",
+                    "em_routed",
+                    "labelled",
+                    "own_minus_pooled",
+                    "routed_minus_pooled",
+                )
+            ]
+            lines.append(f"| {name} | " + " | ".join("–" if v is None else f"{v:.3f}"
+                                                     for v in cells) + " |")  # fmt: skip
         lines.append("")
     return "\n".join(lines)
 
