@@ -311,19 +311,28 @@ def concatenate_counts(parts: Sequence[CountsData]) -> CountsData:
                       tuple(row for p in parts for row in p.references))  # fmt: skip
 
 
-def _counts_and_log_q(
-    model: torch.nn.Module, features: Any, actions: Any, input_ids: torch.Tensor,
-    attention: torch.Tensor, tokens: torch.Tensor, live: torch.Tensor, pad_id: int,
-) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
-    """([B, p] Σ_t [φ(s_t, a_t); 1] over the live actions, [B] Σ_t log π(a_t | s_t) under
-    the task mask) of action sequences ``tokens`` [B, T] (EOS included)."""
-    from seqil.mdp.actions import state_masks
-
+def pair_rows(
+    features: Any, input_ids: torch.Tensor, attention: torch.Tensor, tokens: torch.Tensor,
+    live: torch.Tensor, pad_id: int,
+) -> torch.Tensor:  # fmt: skip
+    """[B, T, p] [φ(s_t, a_t); 1] along action sequences ``tokens`` [B, T] (EOS included),
+    zero where ``live`` is off: R_θ(ζ) = Σ_t θᵀ(this)[t], and its sum over t is μ(ζ)."""
     tokens = torch.where(live, tokens, torch.full_like(tokens, pad_id))
     states = features.states(input_ids, attention, tokens)
     pairs = features.pairs(states, tokens).float()
-    ones = live.float().unsqueeze(-1)
-    counts = torch.cat([pairs * ones, ones], dim=-1).sum(1)
+    ones = live.float().unsqueeze(-1).to(pairs.device)
+    return torch.cat([pairs * ones, ones], dim=-1)
+
+
+def action_log_probs(
+    model: torch.nn.Module, actions: Any, input_ids: torch.Tensor, attention: torch.Tensor,
+    tokens: torch.Tensor, live: torch.Tensor, pad_id: int,
+) -> torch.Tensor:  # fmt: skip
+    """[B, T] log π(a_t | s_t) of ``tokens`` under the task mask (teacher-forced, with the
+    gradient of ``model``), 0 where ``live`` is off."""
+    from seqil.mdp.actions import state_masks
+
+    tokens = torch.where(live, tokens, torch.full_like(tokens, pad_id))
     start = model.config.decoder_start_token_id
     start = pad_id if start is None else int(start)
     decoder = torch.cat([torch.full_like(tokens[:, :1], start), tokens[:, :-1]], dim=1)
@@ -332,7 +341,16 @@ def _counts_and_log_q(
     allowed = state_masks(actions, input_ids, tokens, tokens.shape[1], logits.shape[-1])
     log_probs = torch.log_softmax(logits.masked_fill(~allowed.to(logits.device), float("-inf")), -1)
     picked = log_probs.gather(2, tokens[..., None])[..., 0]
-    log_q = torch.where(live, picked, torch.zeros_like(picked)).sum(1)
+    return torch.where(live, picked, torch.zeros_like(picked))
+
+
+def _counts_and_log_q(
+    model: torch.nn.Module, features: Any, actions: Any, input_ids: torch.Tensor,
+    attention: torch.Tensor, tokens: torch.Tensor, live: torch.Tensor, pad_id: int,
+) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """([B, p] μ over the live actions, [B] Σ_t log π(a_t | s_t)) of ``tokens`` [B, T]."""
+    counts = pair_rows(features, input_ids, attention, tokens, live, pad_id).sum(1)
+    log_q = action_log_probs(model, actions, input_ids, attention, tokens, live, pad_id).sum(1)
     return counts.cpu(), log_q.cpu()
 
 
@@ -435,12 +453,20 @@ class SampledTasks:
         return concatenate_counts([self.train[n] for n in names])
 
     def score(self, theta: torch.Tensor, name: str) -> dict[str, float]:
-        """Task ``name``'s metrics of θ's decode (``decode_counts``) on the evaluation split:
-        the text metrics and the means of the token scores (descrambling's
-        ``token_kendall_tau``: the order on token ids, what the policy can reach)."""
+        """Task ``name``'s metrics of θ's decode (``decode_counts``) on the evaluation split."""
         data = self.evaluation[name]
         chosen = decode_counts(theta, data)
-        outputs = [list(row[j]) for row, j in zip(data.outputs, chosen, strict=True)]
+        return self.score_outputs(name, [list(r[j]) for r, j in zip(data.outputs, chosen,
+                                                                    strict=True)])  # fmt: skip
+
+    def score_outputs(self, name: str, outputs: Sequence[Sequence[int]]) -> dict[str, float]:
+        """Task ``name``'s metrics of token-id ``outputs`` (one per evaluation row, EOS
+        stripped): the text metrics and the means of the token scores (descrambling's
+        ``token_kendall_tau``: the order on token ids, what the policy can reach)."""
+        data = self.evaluation[name]
+        outputs = [list(o) for o in outputs]
+        if len(outputs) != len(data):
+            raise SeqilError(f"task {name!r}: {len(outputs)} outputs for {len(data)} rows")
         predictions = [self.task.decode(o, self.tokenizer) for o in outputs]
         text = self.task.compute_metrics(predictions, self.references[name])
         scores = {k: float(v) for k, v in text.items()}
@@ -538,6 +564,7 @@ __all__ = [
     "LatticeData",
     "LifelongTasks",
     "SampledTasks",
+    "action_log_probs",
     "build_sampled_tasks",
     "build_tasks",
     "concatenate",
@@ -548,6 +575,7 @@ __all__ = [
     "decoding_theta",
     "final_thetas",
     "lattice_rows",
+    "pair_rows",
     "split_counts",
     "split_rows",
     "task_coordinates",

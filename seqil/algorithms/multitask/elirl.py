@@ -50,9 +50,11 @@ output's length, θ ∈ R^{2·d_model + 1}, every coordinate shared by every tas
 3. as above;
 4. the policy: each source is decoded by the candidate of highest (L s^(t))ᵀμ among the
    frozen policy's greedy output and its samples — the mode of p_{Ls} over the proposal's
-   support. This stands in for a policy trained by RL on that reward (two RL runs per task
-   per order do not fit this project's CPU budget); the zero reward decodes the greedy
-   output, so b_j is the frozen policy itself.
+   support, cheap enough for the results matrix after every task; the zero reward decodes
+   the greedy output, so b_j is the frozen policy itself. With ``policy_steps`` > 0, once
+   the sequence ends each task's policy is also TRAINED on its final reward: a copy of the
+   frozen policy, REINFORCE on θᵀ[φ; 1] − α log π (``elirl_policy``), saved under
+   ``policies/<task>/`` and scored greedily (``policies`` in ``lifelong.json``).
 
 ``method`` runs a comparison on the same features, fits and decoding instead:
 ``independent`` (each task's own θ^(t), no sharing), ``sequential`` (ONE θ fine-tuned task
@@ -159,6 +161,18 @@ class ELIRLConfig(ImitationConfig):
             "help": "the task metric of the results matrix (descrambling: token_kendall_tau)"
         },
     )
+    policy_steps: int = field(
+        default=0,
+        metadata={"help": "the sampled form: REINFORCE steps of each task's policy on its final "
+                  "reward, after the sequence (0: the best-candidate decode only)"},
+    )  # fmt: skip
+    policy_samples: int = field(
+        default=4, metadata={"help": "samples per source of each policy step (>= 2)"}
+    )
+    entropy_weight: float = field(
+        default=1.0,
+        metadata={"help": "α of the policy's reward θᵀ[φ; 1] − α log π (1: its optimum is p_θ)"},
+    )
     candidates: int = field(
         default=8,
         metadata={"help": "the sampled form (no lattice): samples per source of the frozen "
@@ -183,6 +197,12 @@ class ELIRLConfig(ImitationConfig):
         for name in ("irl_steps", "hessian_examples", "candidates"):
             if getattr(self, name) < 1:
                 raise SeqilError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.policy_steps < 0:
+            raise SeqilError(f"policy_steps must be >= 0, got {self.policy_steps}")
+        if self.policy_samples < 2:
+            raise SeqilError(f"policy_samples must be >= 2, got {self.policy_samples}")
+        if not (math.isfinite(self.entropy_weight) and self.entropy_weight >= 0):
+            raise SeqilError(f"entropy_weight must be >= 0, got {self.entropy_weight}")
         if self.encoder_steps < 0:
             raise SeqilError(f"encoder_steps must be >= 0, got {self.encoder_steps}")
         if self.encoder_steps == 0 and self.model is None:
@@ -525,6 +545,52 @@ def task_data(config: ELIRLConfig, prepared: Any) -> LifelongTasks | SampledTask
                                seed=config.seed, eval_seed=candidate_seed(config))  # fmt: skip
 
 
+POLICY_DIR = "policies"
+
+
+def train_policies(config: ELIRLConfig, prepared: Any, tasks: SampledTasks,
+                   state: LifelongState) -> dict[str, dict[str, Any]]:  # fmt: skip
+    """Each task's policy trained on the reward it ends with (``policy_steps`` REINFORCE
+    steps on its training sources, ``elirl_policy``), saved under ``policies/<task>/`` with
+    its greedy scores on the evaluation split; a task whose scores are saved is read back
+    (``--resume``). Returns {task: {"scores", "reward", "first_reward", "dir"}}."""
+    from seqil.algorithms.multitask.elirl_policy import greedy_outputs, train_policy
+    from seqil.mdp.actions import TaskActions
+    from seqil.models.features import StateFeatures
+    from seqil.runs import write_json_atomic
+    from seqil.tasks.pooled import ORIGIN_COLUMN
+
+    features = StateFeatures(prepared.model, prepared.pad_id)
+    actions = TaskActions(prepared.task, prepared.tokenizer, int(prepared.model.config.vocab_size))
+    decode = {"max_length": int(prepared.task.max_target_length), "eos_id": prepared.eos_id,
+              "pad_id": prepared.pad_id}  # fmt: skip
+    out: dict[str, dict[str, Any]] = {}
+    for index, name in enumerate(state.order):
+        folder = Path(config.output_dir) / POLICY_DIR / name
+        record = folder / "scores.json"
+        if config.resume and record.is_file():
+            out[name] = json.loads(record.read_text(encoding="utf-8"))
+            continue
+        theta = policy_theta(config.method, state, name)
+        train_ids = [prepared.train[i]["input_ids"] for i, o in
+                     enumerate(prepared.train_raw[ORIGIN_COLUMN]) if o == name]  # fmt: skip
+        eval_ids = [prepared.eval[i]["input_ids"] for i, o in
+                    enumerate(prepared.eval_raw[ORIGIN_COLUMN]) if o == name]  # fmt: skip
+        policy, stats = train_policy(
+            prepared.model, features, actions, train_ids, theta, steps=config.policy_steps,
+            samples=config.policy_samples, batch_size=config.per_device_train_batch_size,
+            learning_rate=config.learning_rate, entropy_weight=config.entropy_weight,
+            seed=config.seed + index, desc=f"policy: {name}", **decode,
+        )  # fmt: skip
+        outputs = greedy_outputs(policy, actions, eval_ids, **decode)
+        policy.save_pretrained(folder)
+        prepared.tokenizer.save_pretrained(folder)
+        out[name] = {"scores": tasks.score_outputs(name, outputs), **stats,
+                     "dir": f"{POLICY_DIR}/{name}"}  # fmt: skip
+        write_json_atomic(record, out[name])
+    return out
+
+
 def train(config: ELIRLConfig) -> dict[str, Any]:
     """Run the task sequence; save the state after each task; return the final summary."""
     from tqdm.auto import tqdm
@@ -542,6 +608,9 @@ def train(config: ELIRLConfig) -> dict[str, Any]:
     encoder_dir = Path(config.output_dir) / ENCODER_DIR
     resuming = config.resume and (encoder_dir / "config.json").is_file()
     prepared = prepare(config, model_dir=str(encoder_dir) if resuming else None)
+    if config.policy_steps and prepared.task.lattice(prepared.tokenizer) is not None:
+        raise SeqilError("policy_steps is for the sampled form: on a tag lattice the policy is "
+                         "the exact CRF decode already")  # fmt: skip
     torch.manual_seed(config.seed)
     order = task_order(config, prepared.task.origins)
     if not resuming:
@@ -569,7 +638,8 @@ def train(config: ELIRLConfig) -> dict[str, Any]:
         bar.set_postfix(average=f"{transfer_summary(state)['average_after'][-1]:.3f}")
     bar.close()
     summary = transfer_summary(state)
-    steps = encoder_steps + state.iterations
+    policies = train_policies(config, prepared, tasks, state) if config.policy_steps else {}
+    steps = encoder_steps + state.iterations + config.policy_steps * len(policies)
     final = {name: state.scores[-1][name] for name in order}
     metrics: dict[str, Any] = {
         f"average_{config.metric}": summary["average_after"][-1],
@@ -577,6 +647,13 @@ def train(config: ELIRLConfig) -> dict[str, Any]:
         "train_steps": float(steps), "total_steps": float(steps),
         "encoder_steps": float(encoder_steps), "lbfgs_iterations": float(state.iterations),
     }  # fmt: skip
+    if policies:
+        metrics["policy_steps"] = float(config.policy_steps * len(policies))
+        metrics[f"policy_average_{config.metric}"] = sum(
+            p["scores"][config.metric] for p in policies.values()
+        ) / len(policies)
+        for name, trained in policies.items():
+            metrics[f"{name}/policy_{config.metric}"] = trained["scores"][config.metric]
     for name in order:
         metrics.update({f"{name}/{k}": v for k, v in final[name].items()})
     sampled = {"candidates": config.candidates, "candidate_seed": candidate_seed(config),
@@ -584,6 +661,7 @@ def train(config: ELIRLConfig) -> dict[str, Any]:
     write_json_atomic(Path(config.output_dir) / LIFELONG_FILE, {
         "format": LIFELONG_FORMAT, "form": tasks.form, **(sampled if tasks.form == "sampled"
                                                            else {}),
+        "policies": policies,
         "method": config.method, "order": order,
         "metric": config.metric, "split": config.eval_split, "results": state.results,
         "baseline": state.baseline, "average_after": summary["average_after"],
@@ -597,6 +675,7 @@ def train(config: ELIRLConfig) -> dict[str, Any]:
 __all__ = [
     "ELIRLConfig",
     "LifelongState",
+    "POLICY_DIR",
     "candidate_seed",
     "fit_counts",
     "fit_reward",
@@ -609,5 +688,6 @@ __all__ = [
     "task_hessian",
     "task_order",
     "train",
+    "train_policies",
     "transfer_summary",
 ]
