@@ -201,6 +201,68 @@ def test_seqil_evaluate_redraws_the_candidates_training_scored(sampled_runs, tmp
     assert "highest reward" in (out / "report.md").read_text()
 
 
+def test_policies_trained_on_each_final_reward_are_saved_and_scored(tmp_path):
+    """--policy-steps: after the sequence each task's policy is the frozen policy trained by
+    REINFORCE on its final reward, saved under policies/<task>/ and scored greedily."""
+    from transformers import AutoModelForSeq2SeqLM
+
+    family = tmp_path / "descramble.yaml"
+    family.write_text(
+        "name: d\ntasks:\n  - {name: long, task: descramble}\n"
+        "  - {name: short, task: descramble, options: {max_source_length: 6}}\n"
+    )
+    flags = [f if f != FAMILY else str(family) for f in COMMON]
+    out = tmp_path / "run"
+    assert main(["train", "--algo", "elirl", *flags, "--metric", "token_kendall_tau",
+                 "--candidates", "3", "--basis-size", "1", "--policy-steps", "3",
+                 "--policy-samples", "2", "--output-dir", str(out)]) == 0  # fmt: skip
+    record = json.loads((out / "lifelong.json").read_text())
+    assert set(record["policies"]) == {"long", "short"}
+    frozen = AutoModelForSeq2SeqLM.from_pretrained(out / "encoder")
+    for trained in record["policies"].values():
+        assert -1 <= trained["scores"]["token_kendall_tau"] <= 1
+        policy = AutoModelForSeq2SeqLM.from_pretrained(out / trained["dir"])
+        moved = [not torch.equal(a, b) for a, b in
+                 zip(policy.parameters(), frozen.parameters(), strict=True)]  # fmt: skip
+        assert any(moved)  # three Adam steps changed the copy, not the frozen policy
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["policy_steps"] == 6
+    assert metrics["train_steps"] == 4 + metrics["lbfgs_iterations"] + 6
+
+
+def test_token_rewards_sum_to_the_counts_return():
+    """The policy's per-token reward θᵀ[φ(s_t, a_t); 1] sums, along an output, to the θᵀμ
+    the fits and the candidate decode read."""
+    from seqil.algorithms.multitask.elirl_policy import token_rewards
+    from seqil.mdp.actions import TaskActions
+    from seqil.mdp.lifelong import counts_rows
+    from seqil.models import build_default_model
+    from seqil.models.features import StateFeatures
+    from seqil.tasks import get_task
+
+    task = get_task("descramble", max_source_length=8, max_target_length=8)
+    train = task.load(split="train").select(range(4))
+    tok = task.build_tokenizer(train)
+    encoded = task.encode(train, tok)
+    torch.manual_seed(0)
+    net = build_default_model(len(tok), pad_id=tok.pad_token_id, eos_id=tok.eos_token_id).eval()
+    features = StateFeatures(net, tok.pad_token_id)
+    actions = TaskActions(task, tok, net.config.vocab_size)
+    data = counts_rows(net, features, actions, encoded, samples=2, max_length=8,
+                       eos_id=tok.eos_token_id, pad_id=tok.pad_token_id, seed=1)  # fmt: skip
+    theta = torch.randn(data.expert.shape[1], generator=torch.Generator().manual_seed(2))
+    eos = tok.eos_token_id
+    for r, source in enumerate(encoded["input_ids"]):
+        output = list(data.outputs[r][1])  # sample 0
+        tokens = torch.tensor([[*output, eos]])
+        ids = torch.tensor([source])
+        live = torch.ones_like(tokens, dtype=torch.bool)
+        per_token = token_rewards(theta, features, ids, torch.ones_like(ids), tokens, live,
+                                  tok.pad_token_id)  # fmt: skip
+        assert float(per_token.sum()) == pytest.approx(float(data.samples[r, 0] @ theta),
+                                                       abs=1e-3)  # fmt: skip
+
+
 def test_the_sampled_form_names_the_metrics_it_can_score(tmp_path, capsys):
     family = tmp_path / "descramble.yaml"
     family.write_text(
@@ -220,6 +282,8 @@ def test_elirl_config_refuses_bad_values(tmp_path, capsys):
         (["--basis-ridge", "0"], "basis_ridge must be > 0"),
         (["--task-order", "person,location"], "task_order must name every"),
         (["--candidates", "0"], "candidates must be >= 1"),
+        (["--policy-samples", "1"], "policy_samples must be >= 2"),
+        (["--policy-steps", "2"], "policy_steps is for the sampled form"),
     ):
         code = main(["train", "--algo", "elirl", *COMMON, *flags,
                      "--output-dir", str(tmp_path / "x")])  # fmt: skip
