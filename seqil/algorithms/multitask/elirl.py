@@ -50,7 +50,8 @@ output's length, θ ∈ R^{2·d_model + 1}, every coordinate shared by every tas
 3. as above;
 4. the policy: each source is decoded by the candidate of highest (L s^(t))ᵀμ among the
    frozen policy's greedy output and its samples — the mode of p_{Ls} over the proposal's
-   support, cheap enough for the results matrix after every task; the zero reward decodes
+   support, cheap enough for the results matrix after every task (a policy trained by RL
+   per task per row is not); the zero reward decodes
    the greedy output, so b_j is the frozen policy itself. With ``policy_steps`` > 0, once
    the sequence ends each task's policy is also TRAINED on its final reward: a copy of the
    frozen policy, REINFORCE on θᵀ[φ; 1] − α log π (``elirl_policy``), saved under
