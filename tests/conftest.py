@@ -47,3 +47,22 @@ def load_script(relative: str) -> ModuleType:
     sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
+
+
+def tiny_descramble(rows: int, length: int = 8):
+    """(task, tokenizer, encoded first ``rows`` training rows, a tiny T5 in eval mode, its
+    TaskActions) on the embedded descrambling sentences: the shared setup of the tests that
+    run a policy through the bag mask."""
+    import torch
+
+    from seqil.mdp.actions import TaskActions
+    from seqil.models import build_default_model
+    from seqil.tasks import get_task
+
+    task = get_task("descramble", max_source_length=length, max_target_length=length)
+    train = task.load(split="train").select(range(rows))
+    tok = task.build_tokenizer(train)
+    encoded = task.encode(train, tok)
+    torch.manual_seed(0)
+    net = build_default_model(len(tok), pad_id=tok.pad_token_id, eos_id=tok.eos_token_id).eval()
+    return task, tok, encoded, net, TaskActions(task, tok, net.config.vocab_size)

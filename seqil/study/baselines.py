@@ -229,6 +229,32 @@ def score_outputs(
     return metrics
 
 
+def trivial_by_origin(loaded: Any, metric: str) -> dict[str, float]:
+    """The task's trivial policy (``TRIVIAL``: all-O tagging, the scrambled source copied, a
+    random extract) on each origin's rows of a pooled split, scored by ``metric`` as
+    ``score_outputs`` scores a policy. ``loaded``: a ``seqil.evaluation.RunSplit`` of a
+    pooled run ({} when the task has no trivial policy)."""
+    from seqil.mdp.batching import strip_reference
+    from seqil.tasks.pooled import ORIGIN_COLUMN
+
+    task, tokenizer, raw, encoded = loaded.task, loaded.tokenizer, loaded.raw, loaded.encoded
+    eos, pad = tokenizer.eos_token_id, tokenizer.pad_token_id
+    references = [strip_reference(x, eos, pad) for x in encoded["labels"]]
+    sources = [strip_reference(x, eos, pad) for x in encoded["input_ids"]]
+    made = TRIVIAL[task.kind]({"tokenizer": tokenizer}, references, sources)
+    if made is None:
+        return {}
+    outputs = made[1]
+    origins = list(raw[ORIGIN_COLUMN])
+    out = {}
+    for origin in dict.fromkeys(origins):
+        mine = [i for i, o in enumerate(origins) if o == origin]
+        scores = score_outputs(task, tokenizer, raw.select(mine), [outputs[i] for i in mine],
+                               [references[i] for i in mine])  # fmt: skip
+        out[origin] = float(scores[metric])
+    return out
+
+
 # ---------------------------------------------------------------------- trivial policies
 def _all_o(loaded: dict[str, Any], references: list, sources: list) -> tuple[str, list] | None:
     tokenizer = loaded["tokenizer"]

@@ -233,9 +233,7 @@ def copied_source_floor(args: argparse.Namespace, row: str) -> dict[str, float]:
     """Each task's trivial policy on the rows every method is scored on (the scrambled
     source copied: ``seqil.study.baselines.TRIVIAL``), by the study's metric."""
     from seqil.evaluation import load_run_split
-    from seqil.mdp.batching import strip_reference
-    from seqil.study.baselines import TRIVIAL, score_outputs
-    from seqil.tasks.pooled import ORIGIN_COLUMN
+    from seqil.study.baselines import trivial_by_origin
 
     run_dir = Path(args.output_dir) / "seed0" / row
     if not (run_dir / "lifelong.json").is_file():
@@ -243,19 +241,7 @@ def copied_source_floor(args: argparse.Namespace, row: str) -> dict[str, float]:
     metric = json.loads((run_dir / "lifelong.json").read_text(encoding="utf-8"))["metric"]
     loaded = load_run_split(str(run_dir), split=args.eval_split,
                             max_examples=args.max_eval_examples)  # fmt: skip
-    task, tokenizer, raw, encoded = loaded.task, loaded.tokenizer, loaded.raw, loaded.encoded
-    eos, pad = tokenizer.eos_token_id, tokenizer.pad_token_id
-    references = [strip_reference(x, eos, pad) for x in encoded["labels"]]
-    sources = [strip_reference(x, eos, pad) for x in encoded["input_ids"]]
-    _, outputs = TRIVIAL[task.kind]({"tokenizer": tokenizer}, references, sources)
-    origins = list(raw[ORIGIN_COLUMN])
-    out = {}
-    for origin in dict.fromkeys(origins):
-        mine = [i for i, o in enumerate(origins) if o == origin]
-        scores = score_outputs(task, tokenizer, raw.select(mine), [outputs[i] for i in mine],
-                               [references[i] for i in mine])  # fmt: skip
-        out[origin] = float(scores[metric])
-    return out
+    return trivial_by_origin(loaded, metric)
 
 
 BROADEST = "all"  # the task whose annotation tags every type

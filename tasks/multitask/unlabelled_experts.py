@@ -151,32 +151,14 @@ def trivial_scores(args: argparse.Namespace, pool: str) -> dict[str, float]:
     """Each expert's trivial policy on its test rows (``seqil.study.baselines.TRIVIAL``:
     all-O tagging, or the scrambled source copied), scored by the task's own metric."""
     from seqil.evaluation import load_run_split
-    from seqil.mdp.batching import strip_reference
-    from seqil.study.baselines import TRIVIAL, score_outputs
+    from seqil.study.baselines import trivial_by_origin
     from seqil.tasks.family import DEFAULT_METRICS
-    from seqil.tasks.pooled import ORIGIN_COLUMN
 
     run = Path(args.output_dir) / pool / "seed0" / "pooled" / "run"
     if not (run / "metrics.json").is_file():
         return {}
     loaded = load_run_split(str(run), split="test", max_examples=args.max_test_examples)
-    task, tokenizer, raw, encoded = loaded.task, loaded.tokenizer, loaded.raw, loaded.encoded
-    eos, pad = tokenizer.eos_token_id, tokenizer.pad_token_id
-    references = [strip_reference(x, eos, pad) for x in encoded["labels"]]
-    sources = [strip_reference(x, eos, pad) for x in encoded["input_ids"]]
-    made = TRIVIAL[task.kind]({"tokenizer": tokenizer}, references, sources)
-    if made is None:
-        return {}
-    outputs = made[1]
-    metric = DEFAULT_METRICS[task.kind]
-    origins = list(raw[ORIGIN_COLUMN])
-    out = {}
-    for origin in dict.fromkeys(origins):
-        mine = [i for i, o in enumerate(origins) if o == origin]
-        scores = score_outputs(task, tokenizer, raw.select(mine), [outputs[i] for i in mine],
-                               [references[i] for i in mine])  # fmt: skip
-        out[origin] = float(scores[metric])
-    return out
+    return trivial_by_origin(loaded, DEFAULT_METRICS[loaded.task.kind])
 
 
 def entity_rows(pool: str) -> list[bool] | None:

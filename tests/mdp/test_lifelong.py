@@ -114,20 +114,12 @@ def test_counts_rows_sum_the_frozen_features_over_allowed_outputs():
     """Each row's counts are Σ_t [φ(s_t, a_t); 1] of StateFeatures along its actions, the
     samples are permutations of the source (the bag mask), log q is the masked policy's, and
     the same seed draws the same samples."""
-    from seqil.mdp.actions import TaskActions
     from seqil.mdp.batching import pad_batch
-    from seqil.models import build_default_model
     from seqil.models.features import StateFeatures
-    from seqil.tasks import get_task
+    from tests.conftest import tiny_descramble
 
-    task = get_task("descramble", max_source_length=8, max_target_length=8)
-    train = task.load(split="train").select(range(6))
-    tok = task.build_tokenizer(train)
-    encoded = task.encode(train, tok)
-    torch.manual_seed(0)
-    net = build_default_model(len(tok), pad_id=tok.pad_token_id, eos_id=tok.eos_token_id).eval()
+    _, tok, encoded, net, actions = tiny_descramble(6)
     features = StateFeatures(net, tok.pad_token_id)
-    actions = TaskActions(task, tok, net.config.vocab_size)
     kwargs = dict(samples=3, max_length=8, eos_id=tok.eos_token_id, pad_id=tok.pad_token_id,
                   seed=5, batch_size=4)  # fmt: skip
     data = counts_rows(net, features, actions, encoded, **kwargs)

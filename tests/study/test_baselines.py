@@ -170,3 +170,36 @@ def test_anchors_are_measured_once(tmp_path: Path, monkeypatch) -> None:
     )
     study_anchors(changed, cells, log=lambda _: None)
     assert len(calls) == 2  # another test split: measured again
+
+
+def test_the_trivial_policy_by_origin_copies_each_origins_sources(tmp_path: Path) -> None:
+    """On a pool of two descrambling experts, each origin's score is the copied source's,
+    scored on that origin's rows alone by ``score_outputs``."""
+    from types import SimpleNamespace
+
+    from seqil.mdp.batching import strip_reference
+    from seqil.study.baselines import trivial_by_origin
+    from seqil.tasks import get_task
+    from seqil.tasks.pooled import ORIGIN_COLUMN
+
+    family = tmp_path / "pool.yaml"
+    family.write_text(
+        "name: p\ntasks:\n  - {name: long, task: descramble}\n"
+        "  - {name: short, task: descramble, options: {max_source_length: 6}}\n"
+    )
+    task = get_task("pooled", family=str(family))
+    raw = task.load(split="validation")
+    tok = task.build_tokenizer(task.load(split="train"))
+    encoded = task.encode(raw, tok)
+    loaded = SimpleNamespace(task=task, tokenizer=tok, raw=raw, encoded=encoded)
+    scores = trivial_by_origin(loaded, "token_kendall_tau")
+    assert set(scores) == {"long", "short"}
+    eos, pad = tok.eos_token_id, tok.pad_token_id
+    for origin, value in scores.items():
+        mine = [i for i, o in enumerate(raw[ORIGIN_COLUMN]) if o == origin]
+        sources = [strip_reference(encoded[i]["input_ids"], eos, pad) for i in mine]
+        references = [strip_reference(encoded[i]["labels"], eos, pad) for i in mine]
+        expected = score_outputs(task, tok, raw.select(mine), sources, references)
+        assert value == pytest.approx(expected["token_kendall_tau"])
+    # A trivial policy is not the reference: the copied source is not the sentence.
+    assert all(value < 1.0 for value in scores.values())

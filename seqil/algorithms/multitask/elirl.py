@@ -573,10 +573,11 @@ def train_policies(config: ELIRLConfig, prepared: Any, tasks: SampledTasks,
             out[name] = json.loads(record.read_text(encoding="utf-8"))
             continue
         theta = policy_theta(config.method, state, name)
-        train_ids = [prepared.train[i]["input_ids"] for i, o in
-                     enumerate(prepared.train_raw[ORIGIN_COLUMN]) if o == name]  # fmt: skip
-        eval_ids = [prepared.eval[i]["input_ids"] for i, o in
-                    enumerate(prepared.eval_raw[ORIGIN_COLUMN]) if o == name]  # fmt: skip
+        train_ids, eval_ids = (
+            encoded.select([i for i, o in enumerate(raw[ORIGIN_COLUMN]) if o == name])["input_ids"]
+            for raw, encoded in ((prepared.train_raw, prepared.train),
+                                 (prepared.eval_raw, prepared.eval))
+        )  # fmt: skip
         policy, stats = train_policy(
             prepared.model, features, actions, train_ids, theta, steps=config.policy_steps,
             samples=config.policy_samples, batch_size=config.per_device_train_batch_size,

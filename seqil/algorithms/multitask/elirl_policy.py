@@ -78,16 +78,15 @@ def train_policy(
             < drawn.lengths.to(device)[:, None]
         )
         log_pi = action_log_probs(policy, actions, ids, mask, tokens, live, pad_id)
-        rewards = token_rewards(theta, features, ids, mask, tokens, live, pad_id)
-        rewards = rewards - entropy_weight * log_pi.detach()
+        learnt = token_rewards(theta, features, ids, mask, tokens, live, pad_id)
+        rewards = learnt - entropy_weight * log_pi.detach()
         returns = reward_to_go(rewards, live, 1.0)
         advantages = (returns - leave_one_out_baseline(returns, samples)) * live
         loss = policy_gradient_loss(log_pi, advantages, live)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-        returns_seen.append(float(token_rewards(theta, features, ids, mask, tokens, live,
-                                                pad_id).sum(1).mean()))  # fmt: skip
+        returns_seen.append(float(learnt.sum(1).mean()))
     policy.eval().requires_grad_(False)
     stats = {"reward": returns_seen[-1], "first_reward": returns_seen[0]} if returns_seen else {}
     return policy, stats

@@ -146,17 +146,23 @@ def test_seqil_evaluate_decodes_every_task_as_training_scored_it(runs, tmp_path)
 
 
 # ---------------------------------------------------------------------- the sampled form
+def descramble_flags(folder: Path) -> list[str]:
+    """COMMON with a family of two descrambling tasks of the embedded sentences (no lattice),
+    written in ``folder``: ``long`` (the default sources) and ``short`` (at most 6 tokens)."""
+    family = folder / "descramble.yaml"
+    family.write_text(
+        "name: d\ntasks:\n  - {name: long, task: descramble}\n"
+        "  - {name: short, task: descramble, options: {max_source_length: 6}}\n"
+    )
+    return [f if f != FAMILY else str(family) for f in COMMON]
+
+
 @pytest.fixture(scope="module")
 def sampled_runs(tmp_path_factory) -> dict[str, Path]:
     """Two descrambling tasks of the embedded sentences (no lattice): independent fits, and
     ELIRL with a basis wider than the tasks and no sparsity."""
     root = tmp_path_factory.mktemp("elirl_sampled")
-    family = root / "descramble.yaml"
-    family.write_text(
-        "name: d\ntasks:\n  - {name: long, task: descramble}\n"
-        "  - {name: short, task: descramble, options: {max_source_length: 6}}\n"
-    )
-    flags = [f if f != FAMILY else str(family) for f in COMMON]
+    flags = descramble_flags(root)
     flags += ["--metric", "token_kendall_tau", "--candidates", "4"]
     out = {}
     for name, extra in (("independent", ["--method", "independent"]),
@@ -206,12 +212,7 @@ def test_policies_trained_on_each_final_reward_are_saved_and_scored(tmp_path):
     REINFORCE on its final reward, saved under policies/<task>/ and scored greedily."""
     from transformers import AutoModelForSeq2SeqLM
 
-    family = tmp_path / "descramble.yaml"
-    family.write_text(
-        "name: d\ntasks:\n  - {name: long, task: descramble}\n"
-        "  - {name: short, task: descramble, options: {max_source_length: 6}}\n"
-    )
-    flags = [f if f != FAMILY else str(family) for f in COMMON]
+    flags = descramble_flags(tmp_path)
     out = tmp_path / "run"
     assert main(["train", "--algo", "elirl", *flags, "--metric", "token_kendall_tau",
                  "--candidates", "3", "--basis-size", "1", "--policy-steps", "3",
@@ -234,20 +235,12 @@ def test_token_rewards_sum_to_the_counts_return():
     """The policy's per-token reward θᵀ[φ(s_t, a_t); 1] sums, along an output, to the θᵀμ
     the fits and the candidate decode read."""
     from seqil.algorithms.multitask.elirl_policy import token_rewards
-    from seqil.mdp.actions import TaskActions
     from seqil.mdp.lifelong import counts_rows
-    from seqil.models import build_default_model
     from seqil.models.features import StateFeatures
-    from seqil.tasks import get_task
+    from tests.conftest import tiny_descramble
 
-    task = get_task("descramble", max_source_length=8, max_target_length=8)
-    train = task.load(split="train").select(range(4))
-    tok = task.build_tokenizer(train)
-    encoded = task.encode(train, tok)
-    torch.manual_seed(0)
-    net = build_default_model(len(tok), pad_id=tok.pad_token_id, eos_id=tok.eos_token_id).eval()
+    _, tok, encoded, net, actions = tiny_descramble(4)
     features = StateFeatures(net, tok.pad_token_id)
-    actions = TaskActions(task, tok, net.config.vocab_size)
     data = counts_rows(net, features, actions, encoded, samples=2, max_length=8,
                        eos_id=tok.eos_token_id, pad_id=tok.pad_token_id, seed=1)  # fmt: skip
     theta = torch.randn(data.expert.shape[1], generator=torch.Generator().manual_seed(2))
@@ -264,12 +257,7 @@ def test_token_rewards_sum_to_the_counts_return():
 
 
 def test_the_sampled_form_names_the_metrics_it_can_score(tmp_path, capsys):
-    family = tmp_path / "descramble.yaml"
-    family.write_text(
-        "name: d\ntasks:\n  - {name: a, task: descramble}\n"
-        "  - {name: b, task: descramble, options: {max_source_length: 6}}\n"
-    )
-    flags = [f if f != FAMILY else str(family) for f in COMMON]
+    flags = descramble_flags(tmp_path)
     code = main(["train", "--algo", "elirl", *flags, "--output-dir", str(tmp_path / "x")])
     err = capsys.readouterr().err
     assert code != 0 and "metric must be one of" in err and "token_kendall_tau" in err
