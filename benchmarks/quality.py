@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from seqil.runs import has_run_state
+
 ALGOS = ("bc", "dagger", "scheduled_sampling", "aggrevate")
 # The per-example score bootstrapped for each task, and the corpus metrics shown.
 # Descrambling is judged on the token order against the encoded reference (per-example
@@ -85,8 +87,10 @@ def run_one(
         sys.executable, "-m", "seqil.cli.main", "train", "--algo", algo,
         "--config", str(config), "--task", args.task, "--output-dir", str(out),
         "--seed", str(seed), "--eval-split", "test", "--max-eval-examples", str(args.test_size),
-        "--disable-tqdm", "true", "--resume", *extra,
+        "--disable-tqdm", "true", *extra,
     ]  # fmt: skip
+    if has_run_state(out):  # finished or killed: continue it (--resume needs a run)
+        cmd.append("--resume")
     if args.init and name is None:
         # Stage 2: every learner starts from this seed's stage-1 run.
         cmd += ["--model", str(Path(args.out) / f"init-{args.init}-seed{seed}")]

@@ -26,6 +26,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from seqil.runs import has_run_state
+
 REWARD_LEARNERS = {"cr", "bc_cr", "gail", "bc_gail", "airl", "bc_airl", "red", "bc_red", "dril"}
 LAZY_LEARNERS = {"knn", "lwl"}
 
@@ -36,8 +38,10 @@ def cell_command(args: argparse.Namespace, algo: str, out: Path, init: Path | No
         sys.executable, "-m", "seqil.cli.main", "train", "--algo", algo,
         "--config", f"tasks/{args.task}/configs/{algo}.yaml", "--task", args.task,
         "--output-dir", str(out), "--seed", str(args.seed), "--max-steps", str(args.steps),
-        "--max-eval-examples", str(args.eval_examples), "--disable-tqdm", "true", "--resume",
+        "--max-eval-examples", str(args.eval_examples), "--disable-tqdm", "true",
     ]  # fmt: skip
+    if has_run_state(out):  # finished or killed: continue it (--resume needs a run)
+        cmd.append("--resume")
     if args.data:
         cmd += ["--data", args.data]
     if args.max_train_examples:

@@ -6,9 +6,12 @@
 - ``ScheduledSamplingCallback``: scheduled sampling's ε schedule driving the batches;
 - ``RLLossCallback``: a mixed ML + RL loss (or any RL learner's) in place of the Trainer's.
 
-The last two rewrite batches or the loss, which a callback cannot do alone: mix
-``SeqilTrainerMixin`` into the Trainer class (or use ``SeqilSeq2SeqTrainer``) and call
-``callback.attach(trainer)``::
+The first two go in the usual place, ``Trainer(callbacks=[...])``, or through
+``callback.attach(trainer)``; either way they log through the trainer, so their figures
+reach every ``report_to`` integration. The last two rewrite batches or the loss, which a
+callback cannot do alone: mix ``SeqilTrainerMixin`` into the Trainer class (or use
+``SeqilSeq2SeqTrainer``) and call ``callback.attach(trainer)``. An ``AggregatedDataset``
+needs seqil's ``Collator`` (its rows carry their own roll-in's decoder inputs)::
 
     dataset = AggregatedDataset(task.encode(train, tokenizer), start_id=tokenizer.pad_token_id)
     trainer = SeqilSeq2SeqTrainer(model=model, args=args, train_dataset=dataset,
@@ -32,6 +35,40 @@ from seqil.algorithms.hooks import SeqilTrainerMixin
 from seqil.errors import SeqilError
 
 PREFIX = "eval_exposure/"
+
+
+def _constructing_trainer() -> Any:
+    """The Trainer whose ``__init__`` is running, or None.
+
+    ``Trainer(callbacks=[cb])`` calls ``cb.on_init_end`` from its own ``__init__`` but
+    hands a callback no reference to itself; a callback that logs needs ``trainer.log``
+    (the route to every ``report_to`` integration), so it finds the trainer on the stack.
+    """
+    import sys
+
+    from transformers import Trainer
+
+    frame = sys._getframe(1)
+    while frame is not None:
+        candidate = frame.f_locals.get("self")
+        if isinstance(candidate, Trainer):
+            return candidate
+        frame = frame.f_back
+    return None
+
+
+def _bind_trainer(callback: Any, name: str) -> Any:
+    """``callback.trainer``, found at ``on_init_end`` when the callback was passed to the
+    Trainer's constructor; one clear error where no trainer can be found."""
+    if callback.trainer is None:
+        trainer = _constructing_trainer()
+        if trainer is None:
+            raise SeqilError(
+                f"{name} logs through its trainer and found none: build the Trainer, then "
+                f"call {name}(...).attach(trainer)"
+            )
+        callback.trainer = trainer
+    return callback.trainer
 
 
 class ExposureBiasCallback(TrainerCallback):
@@ -76,17 +113,23 @@ class ExposureBiasCallback(TrainerCallback):
             )
         self.task, self.tokenizer = task, tokenizer
         self.raw = dataset.select(range(min(max_examples, len(dataset))))
+        task.check_rows(self.raw)  # a split of another task would score nonsense
         self.encoded = task.encode(self.raw, tokenizer)
         self.batch_size, self.min_count = batch_size, min_count
         self.trainer: Any = None
         self.history: list[dict[str, float]] = []
 
     def attach(self, trainer: Any) -> ExposureBiasCallback:
-        """Let the callback log through ``trainer`` (adds it to the trainer if needed)."""
+        """Let the callback log through ``trainer`` (adds it to the trainer if needed).
+        Passing it as ``Trainer(callbacks=[...])`` does the same."""
         self.trainer = trainer
         if self not in trainer.callback_handler.callbacks:
             trainer.add_callback(self)
         return self
+
+    def on_init_end(self, args, state, control, **kwargs):  # type: ignore[override]
+        _bind_trainer(self, "ExposureBiasCallback")
+        return control
 
     def figures(self, model: Any) -> dict[str, float]:
         """The headline figures of ``model`` on the sample, without the prefix."""
@@ -252,19 +295,36 @@ class DAggerCallback(TrainerCallback):
         for name, value in (("every_epochs", every_epochs), ("every_steps", every_steps)):
             if value is not None and value < 1:
                 raise SeqilError(f"{name} must be >= 1, got {value}")
+        if examples_per_round is not None and examples_per_round < 1:
+            raise SeqilError(f"examples_per_round must be >= 1, got {examples_per_round}")
+        if mixing not in ("state", "roll"):
+            raise SeqilError(f"mixing must be 'state' or 'roll', got {mixing!r}")
         self.task, self.tokenizer, self.dataset = task, tokenizer, dataset
         self.every_epochs, self.every_steps = every_epochs, every_steps
         self.beta = beta if beta is not None else (lambda i: 0.5**i)
+        if not callable(self.beta):
+            if isinstance(self.beta, bool) or not isinstance(self.beta, (int, float)):
+                raise SeqilError(f"beta must be a number in [0, 1] or a function, got {beta!r}")
+        self.beta_of(1)  # a β outside [0, 1] is refused now, not at the first round
         self.examples_per_round = examples_per_round
         self.mixing, self.sample, self.seed = mixing, sample, seed
         self.trainer: Any = None
         self.log: list[dict[str, float]] = []
+        self.skipped: list[int] = []
+        """Global steps at which a round was due but skipped: no training step was left."""
 
     def attach(self, trainer: Any) -> DAggerCallback:
+        """Let the callback log through ``trainer`` (adds it to the trainer if needed).
+        Passing it as ``Trainer(callbacks=[...])`` does the same."""
+        _check_collator(trainer)
         self.trainer = trainer
         if self not in trainer.callback_handler.callbacks:
             trainer.add_callback(self)
         return self
+
+    def on_init_end(self, args, state, control, **kwargs):  # type: ignore[override]
+        _check_collator(_bind_trainer(self, "DAggerCallback"))
+        return control
 
     def beta_of(self, round_index: int) -> float:
         value = self.beta(round_index) if callable(self.beta) else float(self.beta)
@@ -293,18 +353,44 @@ class DAggerCallback(TrainerCallback):
             self.trainer.log({f"dagger/{k}": v for k, v in entry.items()})
         return round_index
 
+    def _due(self, state: Any, model: Any) -> bool:
+        """A round is due; it runs only if a training step is left to learn from it."""
+        if model is None:
+            return False
+        if state.max_steps and state.global_step >= state.max_steps:
+            self.skipped.append(int(state.global_step))
+            return False
+        return True
+
     def on_epoch_end(self, args, state, control, model=None, **kwargs):  # type: ignore[override]
-        if self.every_epochs is not None and model is not None:
+        if self.every_epochs is not None:
             epoch = int(round(state.epoch or 0))
-            if epoch > 0 and epoch % self.every_epochs == 0:
+            if epoch > 0 and epoch % self.every_epochs == 0 and self._due(state, model):
                 self.collect_round(model, args)
         return control
 
     def on_step_end(self, args, state, control, model=None, **kwargs):  # type: ignore[override]
-        if self.every_steps is not None and model is not None:
-            if state.global_step > 0 and state.global_step % self.every_steps == 0:
+        if self.every_steps is not None:
+            step = state.global_step
+            if step > 0 and step % self.every_steps == 0 and self._due(state, model):
                 self.collect_round(model, args)
         return control
+
+
+def _check_collator(trainer: Any) -> None:
+    """An ``AggregatedDataset`` row carries the decoder inputs of its own roll-in, which
+    transformers' collators cannot pad ("excessive nesting (decoder_input_ids)")."""
+    from transformers import DataCollatorForSeq2Seq, DataCollatorWithPadding, default_data_collator
+
+    collator = getattr(trainer, "data_collator", None)
+    if isinstance(collator, (DataCollatorForSeq2Seq, DataCollatorWithPadding)) or (
+        collator is default_data_collator
+    ):
+        raise SeqilError(
+            f"an AggregatedDataset needs seqil's collator, not {type(collator).__name__}: "
+            "pass data_collator=seqil.algorithms.data.Collator(tokenizer.pad_token_id) to "
+            "the Trainer (its rows carry their roll-in's decoder_input_ids)"
+        )
 
 
 # ---------------------------------------------------------------------- scheduled sampling

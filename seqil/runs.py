@@ -86,6 +86,32 @@ def write_json_atomic(path: str | os.PathLike[str], payload: Any) -> None:
 # (``rounds/``), DRIL's ensemble (``ensemble/``) and Trainer checkpoints (``checkpoint-N``).
 PARTIAL_RUN_MARKS = ("rounds", "ensemble", "checkpoint-*", "em", "elirl")
 
+#: Files that mark a run folder (or a saved model) and no report folder: an evaluation
+#: report never goes where one of them is (it would replace the run's predictions.jsonl).
+RUN_FILES = ("metrics.json", CONFIG_FILE, "config.json", "model.safetensors", "pytorch_model.bin")
+
+#: Config fields that say how a run is watched or where it is, not what it trains: a
+#: ``--resume`` may change them. Any other field that differs from the saved run's is refused.
+RESUME_FREE_FIELDS = frozenset({
+    "resume", "overwrite_output_dir", "command", "output_dir", "logging_dir", "run_name",
+    "disable_tqdm", "report_to", "logging_steps", "logging_strategy", "logging_first_step",
+    "dataloader_num_workers", "push_to_hub", "hub_model_id", "hub_token", "hub_private_repo",
+    "hub_strategy", "hub_always_push", "threads",
+})  # fmt: skip
+
+
+class RunFinished(SeqilError):
+    """``--resume`` on a finished run with its own options: there is nothing left to train.
+    ``seqil.algorithms.get_algorithm``'s learners return ``metrics`` (the saved record,
+    untouched) instead of training again."""
+
+    def __init__(self, out: Path, metrics: dict[str, Any]) -> None:
+        super().__init__(
+            f"{out} is a finished run: nothing to resume (its record is left as it is; "
+            "pass --overwrite-output-dir to train it again)"
+        )
+        self.metrics = metrics
+
 
 def partial_run_state(out: Path) -> list[str]:
     """The saved state of an unfinished run in ``out`` (names from ``PARTIAL_RUN_MARKS``)."""
@@ -94,28 +120,89 @@ def partial_run_state(out: Path) -> list[str]:
     return sorted(p.name for mark in PARTIAL_RUN_MARKS for p in out.glob(mark))
 
 
+def has_run_state(out: str | os.PathLike[str]) -> bool:
+    """Whether ``--resume`` has anything to continue in ``out``: a finished run
+    (``metrics.json``) or an unfinished one's saved state (``PARTIAL_RUN_MARKS``)."""
+    out = Path(out)
+    return (out / "metrics.json").is_file() or bool(partial_run_state(out))
+
+
+def changed_options(saved: dict[str, Any], config: Any) -> list[str]:
+    """``field: saved → now`` for every config field (outside ``RESUME_FREE_FIELDS``) whose
+    value differs from the saved run's config, compared as the JSON both are saved as. A
+    field only one side has (added to seqil after the run was saved) is not compared."""
+    now = json.loads(config.to_json_string())
+    changed = []
+    for key in sorted(set(saved) & set(now)):
+        if key in RESUME_FREE_FIELDS or saved[key] == now[key]:
+            continue
+        changed.append(f"{key}: {saved.get(key)!r} → {now.get(key)!r}")
+    return changed
+
+
 def check_not_clobbering(config: Any) -> None:
-    """Refuse to throw away a run's work: a finished run or a partial one (its rounds,
-    ensemble or checkpoints) is replaced only with ``--overwrite-output-dir`` and continued
-    only with ``--resume``; the two together are contradictory and refused."""
+    """The one guard of every command that writes a run folder (each learner, ``seqil
+    adapt``, the fine-tuning recipe). Refuse to throw away a run's work: a finished run or a
+    partial one (its rounds, ensemble or checkpoints) is replaced only with
+    ``--overwrite-output-dir`` and continued only with ``--resume``; the two together are
+    contradictory. ``--resume`` needs something to continue, and the options the run was
+    trained with: a changed option is refused, and a finished run raises
+    :class:`RunFinished` (its record is never rewritten)."""
     out = Path(config.output_dir or "")
-    if config.resume and config.overwrite_output_dir:
+    resume = bool(getattr(config, "resume", False))
+    overwrite = bool(getattr(config, "overwrite_output_dir", False))
+    if out.exists() and not out.is_dir():
+        raise SeqilError(f"--output-dir {out}: a file, not a folder; give a folder for the run")
+    if resume and overwrite:
         raise SeqilError(
             "give --resume (continue the run in --output-dir) or --overwrite-output-dir "
             "(replace it), not both"
         )
-    if config.resume or config.overwrite_output_dir:
+    if overwrite:
         return
+    if resume:
+        if not has_run_state(out):
+            raise SeqilError(
+                f"--resume: {out} holds no run to continue (no metrics.json, no saved "
+                f"{', '.join(PARTIAL_RUN_MARKS)}); drop --resume to start it"
+            )
+        saved = read_run_config(out)
+        changed = changed_options(saved, config) if saved else []
+        if changed:
+            raise SeqilError(
+                f"--resume: {out} was trained with other options ({'; '.join(changed)}); "
+                "resume with the run's own options, or pass --overwrite-output-dir to train "
+                "it again"
+            )
+        if (out / "metrics.json").is_file():
+            metrics = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+            raise RunFinished(out, metrics)
+        return
+    hint = "pass --resume to continue it, " if hasattr(config, "resume") else ""
     if (out / "metrics.json").exists():
         raise SeqilError(
-            f"{out} already holds a finished run; pass --resume to continue it, "
-            "--overwrite-output-dir to replace it, or another --output-dir"
+            f"{out} already holds a finished run; {hint}pass --overwrite-output-dir to "
+            "replace it, or give another --output-dir"
         )
     state = partial_run_state(out)
     if state:
         raise SeqilError(
-            f"{out} holds an unfinished run ({', '.join(state)}); pass --resume to continue "
-            "it, --overwrite-output-dir to discard it, or another --output-dir"
+            f"{out} holds an unfinished run ({', '.join(state)}); {hint}pass "
+            "--overwrite-output-dir to discard it, or give another --output-dir"
+        )
+
+
+def check_report_folder(output: str | os.PathLike[str]) -> None:
+    """An evaluation report's folder: never a file, and never a run folder, whose
+    ``predictions.jsonl`` and README the report would overwrite."""
+    out = Path(output)
+    if out.exists() and not out.is_dir():
+        raise SeqilError(f"--output {out}: a file, not a folder; give a folder for the report")
+    held = [name for name in RUN_FILES if (out / name).is_file()]
+    if held:
+        raise SeqilError(
+            f"--output {out} is a run folder (it holds {', '.join(held)}): an evaluation "
+            f"never writes into a run's files; give another folder, such as {out / 'eval'}"
         )
 
 

@@ -85,14 +85,20 @@ def main(argv: Sequence[str] | None = None, *, task: str | None = None) -> int:
     words = list(sys.argv[1:] if argv is None else argv)
     args = build_parser(task).parse_args(words)
     from seqil.errors import SeqilError
+    from seqil.runs import RunFinished
 
     script = f"tasks/{task}/finetune.py" if task else "tasks/finetune.py"
     try:
         metrics = run(args, command=shlex.join(["python", script, *words]))
+    except RunFinished as finished:
+        print(f"finetune: {finished}", file=sys.stderr)
+        metrics = finished.metrics
     except SeqilError as error:
         print(f"finetune: error: {error}", file=sys.stderr)
         return 2
     print(json.dumps(metrics, indent=2, sort_keys=True))
+    where = args.output_dir or f"runs/finetune-{args.task}"
+    print(f"run saved in {where} (seqil evaluate --model {where} reports on it)")
     return 0
 
 

@@ -86,7 +86,9 @@ def test_the_readme_script_runs_dagger_and_logs_exposure(tmp_path, monkeypatch) 
     exec(_readme_block("DAggerCallback(task, tokenizer, dataset"), namespace)
     dagger, exposure, dataset = namespace["dagger"], namespace["exposure"], namespace["dataset"]
     references = len(dataset.references)
-    assert dataset.rounds == 3 and [e["beta"] for e in dagger.log] == [0.5, 0.25, 0.125]
+    # 3 epochs: rounds after epochs 1 and 2; epoch 3's would train nothing, so it is skipped.
+    assert dataset.rounds == 2 and [e["beta"] for e in dagger.log] == [0.5, 0.25]
+    assert dagger.skipped == [namespace["trainer"].state.max_steps]
     assert len(dataset) > references  # one trajectory per input per round
     assert len(exposure.history) == 3
     history = namespace["trainer"].state.log_history
@@ -174,7 +176,8 @@ def test_dagger_rows_are_trained_on_from_the_next_epoch(tmp_path) -> None:
     )
     trainer.train()
     steps_per_epoch = 96 // 16
-    assert dataset.rounds == 3 and len(dataset) == 96 + 3 * 32
+    # Steps 6 and 12 collect; step 18 is the last, so its round is skipped.
+    assert dataset.rounds == 2 and len(dataset) == 96 + 2 * 32
     first_epoch = [r for batch in spy.rounds[:steps_per_epoch] for r in batch]
     later = [r for batch in spy.rounds[steps_per_epoch:] for r in batch]
     assert set(first_epoch) == {0}  # nothing collected yet when epoch 1 was drawn
@@ -314,3 +317,68 @@ def test_dagger_callback_rounds_never_share_a_seed_stream(monkeypatch) -> None:
             seeds[seed, round_index], subsets[seed, round_index] = calls[0]
     assert len(set(seeds.values())) == len(seeds) == 9
     assert len(set(subsets.values())) == len(subsets)
+
+
+# ---------------------------------------------------------------------- the usual HF way
+def test_callbacks_passed_to_the_trainer_log_to_report_to(tmp_path) -> None:
+    """`Trainer(callbacks=[ExposureBiasCallback(...), DAggerCallback(...)])` used to log
+    nothing: only `.attach(trainer)` gave them a trainer to log through."""
+    from seqil.callbacks import AggregatedDataset, DAggerCallback
+
+    task, train, tok, model, args = _tiny(
+        "descramble", tmp_path, max_steps=4, eval_strategy="steps", eval_steps=2
+    )
+    dataset = AggregatedDataset(task.encode(train, tok), start_id=tok.pad_token_id)
+    dev = task.load(split="validation")
+    exposure = ExposureBiasCallback(task, tok, dev, max_examples=8)
+    dagger = DAggerCallback(task, tok, dataset, every_steps=2, examples_per_round=8)
+    recorder = Recorder()
+    trainer = Seq2SeqTrainer(
+        model=model, args=args, train_dataset=dataset, data_collator=Collator(tok.pad_token_id),
+        eval_dataset=task.encode(dev.select(range(8)), tok).select_columns(["input_ids", "labels"]),
+        callbacks=[recorder, exposure, dagger],
+    )  # fmt: skip
+    assert exposure.trainer is trainer and dagger.trainer is trainer
+    trainer.train()
+    assert any(PREFIX + "fr_error" in log for log in recorder.logs)
+    assert any("dagger/round" in log for log in recorder.logs)
+    # Step 2 collects; step 4 is the last, so its round would train nothing: skipped.
+    assert dataset.rounds == 1 and dagger.skipped == [4]
+
+
+def test_an_aggregated_dataset_needs_seqils_collator(tmp_path) -> None:
+    from transformers import DataCollatorForSeq2Seq
+
+    from seqil.callbacks import AggregatedDataset, DAggerCallback
+
+    task, train, tok, model, args = _tiny("descramble", tmp_path, max_steps=2)
+    dataset = AggregatedDataset(task.encode(train, tok), start_id=tok.pad_token_id)
+    with pytest.raises(SeqilError, match=r"needs seqil's collator.*Collator\(tokenizer"):
+        Seq2SeqTrainer(
+            model=model, args=args, train_dataset=dataset,
+            data_collator=DataCollatorForSeq2Seq(tok, model=model),
+            callbacks=[DAggerCallback(task, tok, dataset)],
+        )  # fmt: skip
+
+
+def test_callback_options_are_checked_when_built() -> None:
+    from seqil.callbacks import AggregatedDataset, DAggerCallback
+
+    task = get_task("descramble")
+    train = task.load(split="train").select(range(4))
+    tok = task.build_tokenizer(train)
+    dataset = AggregatedDataset(task.encode(train, tok), start_id=tok.pad_token_id)
+    for beta in (1.5, -0.1, lambda i: 2.0):
+        with pytest.raises(SeqilError, match=r"outside \[0, 1\]"):
+            DAggerCallback(task, tok, dataset, beta=beta)
+    with pytest.raises(SeqilError, match="beta must be a number"):
+        DAggerCallback(task, tok, dataset, beta="high")
+    with pytest.raises(SeqilError, match="mixing"):
+        DAggerCallback(task, tok, dataset, mixing="per-token")
+    # A split of another task: NER rows are no descrambling examples, and the reverse.
+    ner = get_task("ner")
+    ner_dev = ner.load(split="validation")
+    with pytest.raises(SeqilError, match="not a descramble example"):
+        ExposureBiasCallback(task, tok, ner_dev)
+    with pytest.raises(SeqilError, match="not a ner example"):
+        ExposureBiasCallback(ner, ner.build_tokenizer(ner_dev), task.load(split="validation"))

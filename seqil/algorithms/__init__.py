@@ -79,4 +79,23 @@ def get_algorithm(name: str) -> tuple[type, Callable[[Any], dict[str, float]]]:
         raise UnknownNameError("algorithm", name, ALGORITHMS)
     module_name, config_name = ALGORITHMS[name]
     module = importlib.import_module(module_name)
-    return getattr(module, config_name), module.train
+    return getattr(module, config_name), _leave_finished_runs(module.train)
+
+
+def _leave_finished_runs(train: Callable[[Any], dict[str, float]]) -> Callable[[Any], Any]:
+    """``train``, except that ``--resume`` on a finished run returns its saved metrics and
+    rewrites nothing (``seqil.runs.check_not_clobbering``, which every learner calls first,
+    raises ``RunFinished`` there; a changed option is refused before that)."""
+    import functools
+
+    @functools.wraps(train)
+    def run(config: Any) -> dict[str, float]:
+        from seqil.runs import RunFinished
+
+        try:
+            return train(config)
+        except RunFinished as finished:
+            print(f"seqil: {finished}", flush=True)
+            return finished.metrics
+
+    return run

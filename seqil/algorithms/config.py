@@ -49,6 +49,10 @@ class ImitationConfig(Seq2SeqTrainingArguments):
             "built from a config with a tokenizer trained on the training split"
         },
     )
+    allow_other_task: bool = field(
+        default=False,
+        metadata={"help": "start from a --model run trained on another task (refused unless set)"},
+    )
     tokenizer_kind: str = field(
         default="word", metadata={"help": "tokenizer trained when --model is unset: word or bpe"}
     )
@@ -68,7 +72,7 @@ class ImitationConfig(Seq2SeqTrainingArguments):
         default=None, metadata={"help": "use only the first N training examples"}
     )
     max_eval_examples: int | None = field(
-        default=500, metadata={"help": "evaluate on at most N dev examples (unset: all)"}
+        default=500, metadata={"help": "evaluate on at most N examples of eval_split (0: all)"}
     )
     eval_split: str = field(
         default="validation", metadata={"help": "the split evaluated at the end"}
@@ -134,6 +138,8 @@ class ImitationConfig(Seq2SeqTrainingArguments):
                 raise SeqilError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.dropout_rate < 1.0:
             raise SeqilError(f"dropout_rate must be in [0, 1), got {self.dropout_rate}")
+        if self.max_eval_examples == 0:  # the command line's way to say "the whole split"
+            self.max_eval_examples = None
         for name in ("max_train_examples", "max_eval_examples"):
             value = getattr(self, name)
             if value is not None and value < 1:

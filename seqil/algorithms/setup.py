@@ -87,6 +87,8 @@ def prepare(
     _check_not_empty(config, eval_raw, config.eval_split)
 
     source = model_dir or config.model
+    if model_dir is None and config.model is not None:
+        _check_same_task(config)
     if source is not None:
         tokenizer_path = Path(source) / TOKENIZER_DIR
         tokenizer = load_tokenizer(
@@ -121,6 +123,20 @@ def prepare(
         train=task.encode(train_raw, tokenizer),
         eval_raw=eval_raw,
         eval=task.encode(eval_raw, tokenizer),
+    )
+
+
+def _check_same_task(config: Any) -> None:
+    """A ``--model`` seqil run of another task (a descrambling policy asked to summarise)
+    is refused unless ``allow_other_task`` says it is meant."""
+    from seqil.runs import read_run_config
+
+    saved = read_run_config(config.model).get("task")
+    if saved is None or saved == config.task or getattr(config, "allow_other_task", False):
+        return
+    raise SeqilError(
+        f"--model {config.model} is a run of the {saved!r} task, not {config.task!r}; pass "
+        "--allow-other-task true to start from it anyway"
     )
 
 

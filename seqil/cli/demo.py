@@ -111,6 +111,19 @@ def run_demo(tasks: list[str], episodes: int = 100, split: str = "validation", s
 DEMO_SHOWN = ("token_kendall_tau", "bleu", "exact_match", "tf_error", "fr_error", "error_gap")
 
 
+def _quiet_libraries() -> None:
+    """The libraries' own progress bars (datasets' Map and saving, transformers' weight
+    loading and shard writing) would bury the demo's result; seqil's own bars stay."""
+    import datasets
+    from huggingface_hub.utils import disable_progress_bars
+    from transformers.utils import logging as hf_logging
+
+    datasets.disable_progress_bars()
+    disable_progress_bars()
+    hf_logging.disable_progress_bar()
+    hf_logging.set_verbosity_error()
+
+
 def run_training_demo(
     epochs: float = 40.0,
     seed: int = 0,
@@ -128,15 +141,16 @@ def run_training_demo(
     import time
     from pathlib import Path
 
+    import torch
+
     from seqil.algorithms import get_algorithm
     from seqil.algorithms.config import parse_config
     from seqil.evaluation import run_evaluation
     from seqil.evaluation.compare import compare_reports
 
     if threads:
-        import torch
-
         torch.set_num_threads(threads)
+    _quiet_libraries()
     common = [
         "--task", "descramble", "--seed", str(seed), "--num-train-epochs", str(epochs),
         "--learning-rate", "0.003", "--max-eval-examples", str(eval_examples),
@@ -163,7 +177,10 @@ def run_training_demo(
         )
         reports.append(report_dir)
     compare_reports(reports, names=list(per_algo), output=f"{output_dir}/eval")
-    print("\nBC vs DAgger on word descrambling (embedded default data, validation split):")
+    print(
+        "\nBC vs DAgger on word descrambling (embedded default data, validation split; "
+        f"seed {seed}, {torch.get_num_threads()} torch threads):"
+    )
     header = f"  {'learner':<8}" + "".join(f"{k:>18}" for k in (*DEMO_SHOWN, "seconds"))
     print(header)
     for algo, metrics in results.items():

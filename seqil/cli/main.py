@@ -14,7 +14,7 @@ from collections.abc import Sequence
 def _build_parser() -> argparse.ArgumentParser:
     # Both registries are plain dicts: naming them costs no torch / transformers import.
     from seqil.algorithms import list_algorithms
-    from seqil.tasks import list_tasks
+    from seqil.tasks import list_single_tasks, list_tasks
 
     tasks = list_tasks()
     parser = argparse.ArgumentParser(
@@ -68,6 +68,9 @@ def _build_parser() -> argparse.ArgumentParser:
     adapt.add_argument("--eval-split", default="validation", help="split scored at the end")
     adapt.add_argument("--max-eval-examples", type=int, default=500, help="of that split")
     adapt.add_argument("--output-dir", required=True, help="the adapted run's folder")
+    adapt.add_argument(
+        "--overwrite-output-dir", action="store_true", help="replace a run already there"
+    )
     adapt.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     adapt.set_defaults(func=_cmd_adapt)
 
@@ -141,9 +144,11 @@ def _build_parser() -> argparse.ArgumentParser:
         "through each task's gymnasium environment on its embedded default data, and print "
         "the task metrics each reaches.",
     )
-    # The multitask task has no data of its own (its family file names each task's).
-    single = [t for t in tasks if t != "multitask"]
-    rollout.add_argument("--tasks", default=",".join(single), help="comma-separated task names")
+    # The family tasks have no data of their own (their family file names each task's).
+    single = list_single_tasks()
+    rollout.add_argument(
+        "--tasks", default=",".join(single), help=f"comma-separated (default: {','.join(single)})"
+    )
     rollout.add_argument("--episodes", type=int, default=100, help="episodes per task, policy")
     rollout.add_argument("--split", default="validation", help="split to draw episodes from")
     rollout.add_argument("--seed", type=int, default=0, help="random seed")
@@ -270,7 +275,7 @@ def _cmd_adapt(args: argparse.Namespace) -> int:
         task_options=options, learner=args.learner, rounds=args.rounds, beta=args.beta,
         optimizer=args.optimizer, learning_rate=args.learning_rate,
         batch_size=args.batch_size, seed=args.seed, eval_split=args.eval_split,
-        max_eval_examples=args.max_eval_examples,
+        max_eval_examples=args.max_eval_examples, overwrite_output_dir=args.overwrite_output_dir,
     )  # fmt: skip
     metrics = adapt(config)
     added = ", ".join(config.added_tokens) or "none"
@@ -286,6 +291,7 @@ def _train_help(algo: str, config_class: type) -> str:
     """The learner's own options first, then seqil's shared ones, then the Trainer's under
     their own heading, each with its default: HfArgumentParser alone prints ~700 lines of
     TrainingArguments with the seqil options last."""
+    import re
     from dataclasses import fields
 
     from transformers import HfArgumentParser, Seq2SeqTrainingArguments
@@ -310,6 +316,10 @@ def _train_help(algo: str, config_class: type) -> str:
     for action in helper._actions:
         if action.dest == "help":
             continue
+        if action.help:
+            # argparse %-formats every help text: a plain "1 %" in a field's help would
+            # crash --help (a TypeError / ValueError traceback).
+            action.help = re.sub(r"%(?!\()", "%%", action.help)
         if action.dest in trainer_fields:
             trainer._group_actions.append(action)
         elif action.dest in shared_fields:
@@ -349,6 +359,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     hf_logging.set_verbosity_error()
     hf_logging.disable_progress_bar()  # the weights' loading bar: noise above the report
+    import time
+
+    started = time.time()
     report = run_evaluation(
         args.model, task=args.task, data=args.data, dataset=args.dataset, split=args.split,
         beams=beams, max_examples=args.max_examples, output=args.output,
@@ -357,7 +370,19 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     )  # fmt: skip
     print(to_markdown(report))
     if args.output:
-        print(f"report written to {args.output}/report.json (and report.md, *.png)")
+        from pathlib import Path
+
+        # What this evaluation wrote (a lifelong report has no plots, a family one a
+        # folder per task): named as found, not as hoped.
+        written = sorted(
+            p.name + ("/" if p.is_dir() else "")
+            for p in Path(args.output).iterdir()
+            if p.stat().st_mtime >= started - 1
+        )
+        print(f"report written to {args.output}: {', '.join(written)}")
+    else:
+        print("(report printed only: add --output DIR to write report.json, report.md, "
+              "predictions.jsonl and the plots)")  # fmt: skip
     return 0
 
 

@@ -205,7 +205,10 @@ def run_evaluation(
     from seqil.evaluation.evaluate import evaluate_exposure
     from seqil.evaluation.policies import ModelPolicy
     from seqil.evaluation.report import build_report, write_report
+    from seqil.runs import check_report_folder
 
+    if output:
+        check_report_folder(output)  # before any work: a run's own files are never replaced
     started = time.perf_counter()
     if (Path(model) / LIFELONG_FILE).is_file():
         return _evaluate_lifelong(

@@ -19,7 +19,13 @@ serves episodes of the token-level MDP (docs/design.md §2):
 The action mask is advisory by default, as in most gymnasium environments with an
 ``action_mask``: an action outside it is applied and charged by the loss (a policy that
 ignores the mask runs to truncation with a large loss). ``enforce_mask=True`` refuses such
-an action instead, with a ``SeqilError`` naming it.
+an action instead, with a ``SeqilError`` naming it. A step after the episode ended raises
+(gymnasium's contract): call ``reset()``.
+
+The environment's tokenizer (ids ↔ tokens) and task are attributes of the environment
+itself: ``gymnasium.make`` wraps it, and gymnasium's wrappers do not forward attributes, so
+read them as ``env.unwrapped.tokenizer`` / ``env.unwrapped.task`` (or
+``env.get_wrapper_attr("tokenizer")``).
 
 These environments are for inspection and for RL libraries that want a gymnasium API. Each
 holds a ``TokenMDP`` (``seqil.mdp.batched``) of batch one for its state, rewards, optimal
@@ -146,6 +152,11 @@ class SeqilEnv(gym.Env):
     def step(
         self, action: int | np.integer
     ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        if self._ended:
+            # gymnasium's contract: a finished episode takes no more steps.
+            raise SeqilError(
+                "step() after the episode ended (terminated or truncated): call reset()"
+            )
         action = int(action)
         if not self.action_space.contains(action):
             raise SeqilError(f"action {action} is outside Discrete({self.vocab_size})")
@@ -159,6 +170,7 @@ class SeqilEnv(gym.Env):
         assert result.reward is not None  # the episode has its reference
         info = self._info()
         if terminated or truncated:
+            self._ended = True
             info["loss"] = float(self._mdp.losses()[0])
             # The metrics' rule (seqil.metrics.text.UNK_TEXT): <unk> stays one word.
             info["prediction"] = self.task.decode(self._output(), self.tokenizer)
@@ -188,6 +200,7 @@ class SeqilEnv(gym.Env):
 
     def _start_episode(self) -> None:
         """Reset the batch-of-one MDP to the current example."""
+        self._ended = False
         torch = self._torch
         reference = self._references[self._index]
         self._mdp.reset(

@@ -1,5 +1,5 @@
 """Continual-learning summaries of a results matrix (Lopez-Paz & Ranzato 2017, "Gradient
-Episodic Memory for Continual Learning", §4; ../shared/DESIGN.md §3.3).
+Episodic Memory for Continual Learning", §4; docs/design.md §4.17).
 
 ``results[i][j]`` is the test metric of task j (tasks in arrival order, 0-based) after the
 learner has seen tasks 0 … i; ``baseline[j]`` the metric of task j before any training (the

@@ -23,6 +23,39 @@ def _check_local(name_or_path: str | os.PathLike) -> str:
     return text
 
 
+def _hub_reachable(timeout: float = 3.0) -> bool:
+    """Whether the hub's host (``HF_ENDPOINT``, default huggingface.co) answers a TCP
+    connection within ``timeout`` seconds: without one, huggingface_hub retries each file
+    for 25–50 s before it fails."""
+    import socket
+    from urllib.parse import urlparse
+
+    endpoint = urlparse(os.environ.get("HF_ENDPOINT") or "https://huggingface.co")
+    port = endpoint.port or (80 if endpoint.scheme == "http" else 443)
+    try:
+        socket.create_connection((endpoint.hostname or "huggingface.co", port), timeout).close()
+    except OSError:
+        return False
+    return True
+
+
+def _offline_kwargs(target: str, what: str) -> dict[str, bool]:
+    """``{"local_files_only": True}`` for a hub name when the hub is unreachable (the local
+    cache may still hold it); {} for a folder, with the hub online, or with HF_HUB_OFFLINE."""
+    offline = os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in ("1", "true", "yes", "on")
+    if os.path.exists(target) or offline or _hub_reachable():
+        return {}
+    return {"local_files_only": True}
+
+
+def _unreachable(target: str, what: str, error: Exception) -> SeqilError:
+    return SeqilError(
+        f"could not load {what} {target!r}: the hub is unreachable from here and the local "
+        f"cache does not hold it ({type(error).__name__}); give a local folder, or run where "
+        "the hub is reachable"
+    )
+
+
 def _hub_hint(target: str) -> str:
     """For a hub name that failed to load with the hub online: how to skip its retries."""
     offline = os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in ("1", "true", "yes", "on")
@@ -52,9 +85,15 @@ def load_model(name_or_path: str | os.PathLike, trust_remote_code: bool = False)
     target = _check_local(name_or_path)
     if os.path.isdir(target) and is_lazy_folder(target):
         return load_lazy_policy(target, trust_remote_code=trust_remote_code)
+    _check_weights(target)
+    offline = _offline_kwargs(target, "model")
     try:
-        return AutoModelForSeq2SeqLM.from_pretrained(target, trust_remote_code=trust_remote_code)
+        return AutoModelForSeq2SeqLM.from_pretrained(
+            target, trust_remote_code=trust_remote_code, **offline
+        )
     except (OSError, ValueError, KeyError) as error:
+        if offline:
+            raise _unreachable(target, "the model", error) from error
         raise SeqilError(
             f"could not load a seq2seq model from {target!r}: {error}{_hub_hint(target)}"
         ) from error
@@ -67,9 +106,33 @@ def load_tokenizer(
     from transformers import AutoTokenizer
 
     target = _check_local(name_or_path)
+    offline = _offline_kwargs(target, "tokenizer")
     try:
-        return AutoTokenizer.from_pretrained(target, trust_remote_code=trust_remote_code)
+        return AutoTokenizer.from_pretrained(target, trust_remote_code=trust_remote_code, **offline)
     except (OSError, ValueError, KeyError) as error:
+        if offline:
+            raise _unreachable(target, "the tokenizer", error) from error
         raise SeqilError(
             f"could not load a tokenizer from {target!r}: {error}{_hub_hint(target)}"
         ) from error
+
+
+def _check_weights(target: str) -> None:
+    """A folder's ``*.safetensors`` files must open: a truncated or corrupt one would
+    otherwise surface as a ``SafetensorError`` traceback from deep inside transformers."""
+    if not os.path.isdir(target):
+        return
+    from safetensors import safe_open
+
+    for name in sorted(os.listdir(target)):
+        if not name.endswith(".safetensors"):
+            continue
+        path = os.path.join(target, name)
+        try:
+            with safe_open(path, framework="pt") as handle:
+                handle.keys()
+        except Exception as error:  # noqa: BLE001 — safetensors' errors are not one class
+            raise SeqilError(
+                f"{path}: not a valid safetensors weights file ({error}); the run may have "
+                "been cut off while saving: train it again"
+            ) from None

@@ -6,7 +6,7 @@ prefix only through the previous tag,
     r_θ(s_t, a_t) = u_θ(t, y_t) + A_θ(y_{t−1}, y_t)      (y_{−1} = a start state),
 
 plus an end reward e_θ(y_{T−1}) for the forced EOS, makes the MaxEnt IRL distribution over
-allowed outputs (Ziebart et al. 2008, eqs. 1–4; ../shared/DESIGN.md §3.1)
+allowed outputs (Ziebart et al. 2008, eqs. 1–4; docs/design.md §4.13)
 
     p_θ(y) = exp(R_θ(y)) / Z(θ),   R_θ(y) = Σ_t r_θ(s_t, y_t) + e_θ(y_{T−1}),
 

@@ -33,6 +33,7 @@ from threading import Lock
 from typing import Any
 
 from seqil.errors import SeqilError
+from seqil.runs import has_run_state
 from seqil.study.config import LearnerSpec, StudyConfig, TaskSpec
 
 SCORE_FILE = "score.json"
@@ -114,8 +115,10 @@ class Cell:
         """The ``seqil train`` arguments of this cell."""
         argv = [
             "--task", self.task.task, "--algo", self.learner.algo, "--config", self.config_file,
-            "--seed", str(self.seed), "--output-dir", str(self.directory), "--resume",
+            "--seed", str(self.seed), "--output-dir", str(self.directory),
         ]  # fmt: skip
+        if has_run_state(self.directory):  # a killed cell continues; --resume needs a run
+            argv.append("--resume")
         if self.task.data:
             argv += ["--data", self.task.data]
         if self.task.task_options:

@@ -36,12 +36,23 @@ _REGISTRY: dict[str, str] = {
     "pooled": "seqil.tasks.pooled:PooledTask",
 }
 
-__all__ = ["Task", "TaskOptions", "get_task", "get_task_class", "list_tasks", "option_help"]
+#: Tasks over a family file (each member's data named there): no data of their own.
+FAMILY_TASKS = frozenset({"multitask", "pooled"})
+
+__all__ = [
+    "FAMILY_TASKS", "Task", "TaskOptions", "get_task", "get_task_class", "list_single_tasks",
+    "list_tasks", "option_help",
+]  # fmt: skip
 
 
 def list_tasks() -> list[str]:
     """The registered task names, sorted."""
     return sorted(_REGISTRY)
+
+
+def list_single_tasks() -> list[str]:
+    """The registered tasks with data of their own (not a family's), sorted."""
+    return [name for name in list_tasks() if name not in FAMILY_TASKS]
 
 
 def get_task_class(name: str) -> type[Task]:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import abc
 import dataclasses
 import os
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
@@ -60,12 +61,73 @@ class TaskOptions:
     )
 
     def __post_init__(self) -> None:
+        self._check_types()
         for name in ("max_source_length", "max_target_length"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 2:
                 raise SeqilError(f"{name} must be an int >= 2 (one token and EOS), got {value!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise SeqilError(f"seed must be an int, got {self.seed!r}")
+
+    def _check_types(self) -> None:
+        """Every option against its annotation, so the Python API refuses
+        ``bag_constrained="yes please"`` as YAML and the command line do."""
+        import typing
+
+        hints = typing.get_type_hints(type(self))
+        for item in dataclasses.fields(self):
+            value = getattr(self, item.name)
+            if not _fits(value, hints.get(item.name, Any)):
+                raise SeqilError(
+                    f"task option {item.name}: expected {_describe(hints[item.name])}, "
+                    f"got {value!r}"
+                )
+
+
+def _fits(value: Any, hint: Any) -> bool:
+    """Whether ``value`` has the type ``hint`` (the annotation kinds task options use)."""
+    import types
+    import typing
+    from collections.abc import Sequence as SequenceABC
+
+    origin = typing.get_origin(hint)
+    if hint is Any:
+        return True
+    if origin in (typing.Union, types.UnionType):
+        return any(_fits(value, arg) for arg in typing.get_args(hint))
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    if origin in (tuple, list, SequenceABC):
+        if isinstance(value, str) or not isinstance(value, (list, tuple)):
+            return False
+        args = [a for a in typing.get_args(hint) if a is not Ellipsis]
+        if origin is tuple and args and Ellipsis not in typing.get_args(hint):
+            if len(args) != len(value):
+                return False
+            return all(_fits(v, a) for v, a in zip(value, args, strict=True))
+        return all(_fits(v, args[0]) for v in value) if args else True
+    return True  # an annotation kind no option uses: not checked
+
+
+def _describe(hint: Any) -> str:
+    import types
+    import typing
+
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return " or ".join(_describe(arg) for arg in typing.get_args(hint))
+    if hint is type(None):
+        return "None"
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(
+        hint, str(hint).replace("collections.abc.", "")
+    )
 
 
 def option_help(options_class: type[TaskOptions]) -> dict[str, str]:
@@ -289,22 +351,62 @@ class Task(abc.ABC):
         """
         tokenizer = self._tok(tokenizer)
         self._require_columns(dataset, ("source", "target"))
+        self._cut_rows = 0
 
         def encode_batch(batch: dict[str, list]) -> dict[str, list]:
             return self._encode_batch(batch, tokenizer)
 
-        return dataset.map(encode_batch, batched=True)
+        encoded = dataset.map(encode_batch, batched=True)
+        if self._cut_rows:
+            # One line per split, not one per example: a cut is silent data loss otherwise.
+            warnings.warn(
+                f"task {self.name!r}: {self._cut_rows} of {len(dataset)} examples were longer "
+                f"than max_source_length {self.max_source_length} / max_target_length "
+                f"{self.max_target_length} tokens and were cut (both are task options)",
+                stacklevel=2,
+            )
+        return encoded
+
+    def _note_cut(self, rows: int) -> None:
+        """``rows`` examples of the batch being encoded were cut to the length limits."""
+        self._cut_rows = getattr(self, "_cut_rows", 0) + int(rows)
 
     def _encode_batch(self, batch: dict[str, list], tokenizer: Any) -> dict[str, list]:
         inputs = tokenizer(batch["source"], max_length=self.max_source_length, truncation=True)
         labels = tokenizer(
             text_target=batch["target"], max_length=self.max_target_length, truncation=True
         )
+        # A row at exactly a limit may have been cut: only those are measured again, whole.
+        for texts, ids, limit, key in (
+            (batch["source"], inputs["input_ids"], self.max_source_length, "text"),
+            (batch["target"], labels["input_ids"], self.max_target_length, "text_target"),
+        ):
+            full = [texts[i] for i, row in enumerate(ids) if len(row) >= limit]
+            if full:
+                lengths = tokenizer(**{key: full})["input_ids"]
+                self._note_cut(sum(len(row) > limit for row in lengths))
         return {
             "input_ids": inputs["input_ids"],
             "attention_mask": inputs["attention_mask"],
             "labels": labels["input_ids"],
         }
+
+    def check_rows(self, dataset: Any, rows: int = 32) -> None:
+        """Refuse a split that is not this task's (a NER split given to a descrambling
+        task), judged on its first ``rows`` rows by :meth:`_row_problem`."""
+        self._require_columns(dataset, ("source", "target"))
+        for index in range(min(rows, len(dataset))):
+            row = dataset[index]
+            problem = self._row_problem(row["source"], row["target"])
+            if problem:
+                raise SeqilError(
+                    f"row {index} is not a {self.name} example ({problem}): is the split "
+                    f"from another task? source {row['source'][:60]!r}"
+                )
+
+    def _row_problem(self, source: str, target: str) -> str | None:
+        """Why one (source, target) row cannot be this task's, or None."""
+        return None
 
     @staticmethod
     def _require_columns(dataset: Any, names: Sequence[str]) -> None:

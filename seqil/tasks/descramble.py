@@ -279,6 +279,11 @@ class DescrambleTask(Task):
         self._require_columns(dataset, ("target",))
         return dataset["target"]
 
+    def _row_problem(self, source: str, target: str) -> str | None:
+        if sorted(source.split()) != sorted(target.split()):
+            return "its source is not a reordering of its target's words"
+        return None
+
     def _encode_batch(self, batch: dict[str, list], tokenizer: Any) -> dict[str, list]:
         # Plain truncation would cut the source (a permutation) and the target at different
         # words and break the bag. Keep the target's first `keep` tokens instead and, from the
@@ -290,6 +295,7 @@ class DescrambleTask(Task):
         input_ids, labels = [], []
         for source, target in zip(sources, targets, strict=True):
             if len(target) - 1 > keep or len(source) - 1 > keep:
+                self._note_cut(1)
                 target = target[:-1][:keep]
                 budget = Counter(target)
                 trimmed = []

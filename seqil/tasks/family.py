@@ -6,7 +6,7 @@ A family file (YAML) lists the tasks::
     tasks:
       - name: wikiann_per                    # the task's label: [a-z0-9_], unique
         task: ner                            # a seqil task
-        data: ../shared/data/wikiann_en      # its data (paths comma-separated, or a hub name)
+        data: data/wikiann_en                # its data (paths comma-separated, or a hub name)
         options: {entity_types: [PER]}       # its task options
         weight: 1.0                          # its sampling weight (default 1)
         max_train_examples: 4000             # the first N training examples (optional)

@@ -463,6 +463,13 @@ class NERTask(Task):
         self.tokenizer = tokenizer
         return tokenizer
 
+    def _row_problem(self, source: str, target: str) -> str | None:
+        words, tags = source.split(), target.split()
+        if len(words) != len(tags):
+            return f"{len(words)} words but {len(tags)} tags"
+        bad = [t for t in tags if parse_tag(t, ("B", "I", "E", "S")) is None]
+        return f"{bad[0]!r} is not a tag" if bad else None
+
     def _encode_batch(self, batch: dict[str, list], tokenizer: Any) -> dict[str, list]:
         # Cut words and tags together so that the source and the labels keep one tag per word
         # (what the action mask and the Hamming oracle assume).
@@ -472,6 +479,8 @@ class NERTask(Task):
             words, tags = source.split(), target.split()
             if len(words) != len(tags):
                 raise SeqilError(f"{len(words)} words but {len(tags)} tags in {source!r}")
+            if len(words) > keep:
+                self._note_cut(1)
             sources.append(" ".join(words[:keep]))
             targets.append(" ".join(tags[:keep]))
         inputs = tokenizer(sources)

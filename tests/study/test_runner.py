@@ -56,7 +56,11 @@ def test_plan_order_folders_and_commands(tmp_path: Path) -> None:
     assert value("--max-eval-examples") == "16" and value("--disable-tqdm") == "false"
     assert argv[argv.index("--report-to") + 1] == "none"
     assert value("--model") == str(knn.init_dir) and value("--seed") == "0"
-    assert value("--output-dir") == str(knn.directory) and "--resume" in argv
+    # --resume only where the cell holds a run to continue (it refuses an empty folder).
+    assert value("--output-dir") == str(knn.directory) and "--resume" not in argv
+    knn.directory.mkdir(parents=True)
+    (knn.directory / "rounds").mkdir()
+    assert "--resume" in knn.train_argv()
     assert "--data" not in argv  # the embedded default
     ner = cells[4].train_argv()
     assert ner[ner.index("--data") + 1] == "../shared/data/wikiann_en"

@@ -291,7 +291,7 @@ def _valid_iob2(tags: list[str]) -> bool:
     ("options", "match"),
     [
         ({"oracle": "f1"}, "oracle must be one of hamming, span"),
-        ({"iob2_constraints": "yes"}, "iob2_constraints must be true or false"),
+        ({"iob2_constraints": "yes"}, "iob2_constraints: expected true or false"),
     ],
 )
 def test_bad_oracle_options(options: dict, match: str) -> None:

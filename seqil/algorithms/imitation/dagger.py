@@ -168,6 +168,25 @@ def round_steps(config: DAggerConfig, prepared: Prepared) -> list[int]:
     return out
 
 
+def announce_rounds(config: DAggerConfig, prepared: Prepared, plan: list[int]) -> None:
+    """Say before the first round what the run will do: the roll-ins are not gradient
+    steps, so ``--max-steps`` does not bound them (a round over every training input of a
+    large corpus can take far longer than its steps)."""
+    import sys
+
+    if not is_main():
+        return
+    inputs = planned_examples(prepared, config, 0)
+    print(
+        f"{config.algo}: {config.rounds} rounds; each rolls in {inputs} of "
+        f"{len(prepared.train)} training inputs (--rollin-examples) and labels every state "
+        f"with the oracle, then trains {', '.join(map(str, plan))} steps (--max-steps / "
+        "--steps-per-round bound the steps, not the roll-ins)",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
 def planned_examples(prepared: Prepared, config: DAggerConfig, i: int) -> int:
     """Rows round ``i`` adds to the aggregate: one per input ``round_inputs`` rolls in."""
     if config.rollin_examples is None:
@@ -265,6 +284,7 @@ def train_rounds(
     barrier()
     plan = round_steps(config, prepared)
     check_resumable(manifest, plan, config)
+    announce_rounds(config, prepared, plan)
     optimizers: tuple[Any, Any] | None = None  # (optimizer, scheduler) of prepared.model
     in_memory = -1  # the round whose policy prepared.model holds (-1: the initial one)
     for i in range(config.rounds):

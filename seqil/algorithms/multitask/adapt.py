@@ -14,8 +14,10 @@ split. Adaptation takes ``steps`` optimizer steps (``sgd``, the meta-learners' i
 or ``adam``) on batches of ``min(k, batch_size)`` of them; ``learner: dagger`` splits the
 steps over ``rounds`` rounds, each first rolling in the current policy on the k sources
 (round 0 the expert's own trajectories, then β = ``beta``^r) and relabelling every state
-with the task's oracle — one-shot imitation that uses the expert at adaptation time. k = 0
-or steps = 0 changes no weight. The result is a run folder ``seqil evaluate`` reads.
+with the task's oracle — one-shot imitation that uses the expert at adaptation time. k and
+steps are at least 1 (``seqil evaluate`` scores a run as it is). The result is a run folder
+``seqil evaluate`` reads; like every command that writes one, it refuses to replace a run
+(``overwrite_output_dir``).
 """
 
 from __future__ import annotations
@@ -59,12 +61,19 @@ class AdaptConfig:
     per_device_eval_batch_size: int = field(default=128, metadata={"help": "decoding batch"})
     algo: str = field(default="adapt", metadata={"help": "what made this run"})
     added_tokens: list[str] = field(default_factory=list, metadata={"help": "set by adapt"})
+    overwrite_output_dir: bool = field(
+        default=False, metadata={"help": "replace a run already in output_dir"}
+    )
 
     def __post_init__(self) -> None:
         for name in ("shots", "steps"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise SeqilError(f"{name} must be an int >= 0, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                # k = 0 or no step would only copy the run: `seqil evaluate` scores it as is.
+                raise SeqilError(
+                    f"{name} must be an int >= 1, got {value!r} (to score the run as it is, "
+                    "use seqil evaluate --model RUN)"
+                )
         if self.batch_size < 1 or self.rounds < 1:
             raise SeqilError("batch_size and rounds must be >= 1")
         if self.learner not in LEARNERS:
@@ -147,12 +156,20 @@ def adapt(config: AdaptConfig) -> dict[str, Any]:
     from seqil.algorithms.setup import Prepared
     from seqil.algorithms.trainer import evaluate_policy
     from seqil.models import load_model, load_tokenizer
-    from seqil.runs import TOKENIZER_DIR, read_run_config, save_run
+    from seqil.runs import TOKENIZER_DIR, check_not_clobbering, read_run_config, save_run
 
     if not Path(config.model).is_dir():
         raise SeqilError(f"no such run folder: {config.model}")
-    set_seed(config.seed)
+    check_not_clobbering(config)
+    if Path(config.output_dir).resolve() == Path(config.model).resolve():
+        raise SeqilError(f"--output-dir {config.output_dir} is the --model run itself")
+    if not (Path(config.model) / "config.json").is_file():
+        raise SeqilError(
+            f"--model {config.model} is not a run folder or a saved model (no config.json, "
+            "which `seqil train` and save_pretrained write)"
+        )
     saved = read_run_config(config.model)
+    set_seed(config.seed)
     task, record = target_task(config, saved)
     source = record["data"]
     if source and "," in source:

@@ -607,6 +607,21 @@ def expert_variances(
     return expert, (torch.cat(ids), torch.cat(values))
 
 
+def _announce_ensemble(prepared: Prepared, config: DRILConfig) -> None:
+    """The ensemble's cost, said before it trains: its members' epochs are their own, so
+    ``--max-steps`` (the policy's budget) does not bound them."""
+    batch = config.per_device_train_batch_size * max(1, config.gradient_accumulation_steps)
+    per_member = math.ceil(config.ensemble_epochs * math.ceil(len(prepared.train) / batch))
+    bound = f"; --max-steps {config.max_steps} bounds the policy's steps only" if (
+        config.max_steps and config.max_steps > 0
+    ) else ""  # fmt: skip
+    _say(
+        f"the ensemble: {config.ensemble_size} members × about {per_member} BC steps "
+        f"({config.ensemble_epochs:g} epochs of {len(prepared.train)} examples; shorten it "
+        f"with --ensemble-epochs or --ensemble-size){bound}"
+    )
+
+
 def _say(message: str) -> None:
     """One progress line on stderr (rank 0), beside the members' Trainer progress bars."""
     import sys
@@ -629,6 +644,7 @@ def build_ensemble(
     manifest = open_manifest(prepared, config)
     records = {int(r["index"]): r for r in manifest["members"]}
     members: list[torch.nn.Module] = []
+    _announce_ensemble(prepared, config)
     for index in range(config.ensemble_size):
         record, folder = records.get(index), member_dir(config.output_dir, index)
         if record is not None and record.get("finished") and folder.is_dir():

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 from safetensors.torch import load_file
 
+from seqil.algorithms.multitask.adapt import AdaptConfig
 from seqil.cli.main import main
 from seqil.errors import SeqilError
 
@@ -18,39 +19,28 @@ def _weights(run: Path) -> dict:
     return load_file(str(run / "model.safetensors"))
 
 
-def test_zero_shots_change_nothing(smoke_run: Path, tmp_path: Path) -> None:
-    out = tmp_path / "k0"
-    assert (
-        main(
-            [
-                "adapt",
-                "--model",
-                str(smoke_run),
-                "--task",
-                "ner_person",
-                "--shots",
-                "0",
-                "--steps",
-                "50",
-                "--max-eval-examples",
-                "12",
-                "--output-dir",
-                str(out),
-            ]
-        )
-        == 0
-    )
+def test_a_vanishing_step_reproduces_the_run(smoke_run: Path, tmp_path: Path) -> None:
+    """k = 0 is refused (``seqil evaluate`` scores a run as it is); one SGD step at a
+    vanishing rate changes no float32 weight, so adapt's own evaluation must reproduce the
+    joint run's figures on the same dev rows."""
+    out = tmp_path / "k1"
+    argv = ["adapt", "--model", str(smoke_run), "--task", "ner_person", "--shots", "1",
+            "--steps", "1", "--optimizer", "sgd", "--learning-rate", "1e-30",
+            "--max-eval-examples", "12", "--output-dir", str(out)]  # fmt: skip
+    assert main(argv) == 0
     before, after = _weights(smoke_run), _weights(out)
     assert before.keys() == after.keys()
     assert all((before[k] == after[k]).all() for k in before)
     config = json.loads((out / "config.seqil.json").read_text(encoding="utf-8"))
-    assert config["added_tokens"] == [] and config["shots"] == 0
+    assert config["added_tokens"] == [] and config["shots"] == 1
     metrics = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
     base = json.loads((smoke_run / "metrics.json").read_text(encoding="utf-8"))
-    assert metrics["train_steps"] == 0
+    assert metrics["train_steps"] == 1
     # The same policy on the same dev rows: the joint run's own figures for that task.
     assert metrics["ner_person/span_f1"] == base["ner_person/span_f1"]
     assert metrics["ner_person/fr_error"] == base["ner_person/fr_error"]
+    with pytest.raises(SeqilError, match="shots must be an int >= 1"):
+        AdaptConfig(model=str(smoke_run), task="ner_person", shots=0, output_dir=str(out))
 
 
 def test_a_new_task_with_new_tags_adds_and_records_tokens(smoke_run: Path, tmp_path: Path):
