@@ -214,3 +214,19 @@ def test_help_imports_neither_torch_nor_transformers() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
     )
     assert result.stdout.strip().splitlines()[-1] == "HEAVY=", result.stdout
+
+
+def test_the_package_names_no_path_outside_the_repository() -> None:
+    """Two docstrings cited ../shared/DESIGN.md, which a user does not have: the package
+    cites docs/design.md, and names no file above the repository."""
+    import re
+
+    root = Path(__file__).resolve().parents[1]
+    outside = re.compile(r"\.\./(shared|\.\.)|shared/DESIGN\.md|/work/")
+    hits = [
+        f"{path.relative_to(root)}:{number}"
+        for path in sorted((root / "seqil").rglob("*.py"))
+        for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1)
+        if outside.search(line)
+    ]
+    assert not hits, hits

@@ -149,3 +149,72 @@ def test_train_help_puts_the_learners_options_first(capsys: pytest.CaptureFixtur
     assert where[0] < text.index("--rounds ROUNDS") < where[1]
     assert where[1] < text.index("--task TASK") < where[2] < text.index("--learning_rate")
     assert "aggregation rounds N (default: 4)" in text
+
+
+def _learners() -> list[str]:
+    from seqil.algorithms import list_algorithms
+
+    return list_algorithms()
+
+
+@pytest.mark.parametrize("algo", _learners())
+def test_every_learners_help_prints(algo: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """`--algo aggrevate / red / bc_red --help` crashed on a plain "%" in a help text."""
+    assert main(["train", "--algo", algo, "--help"]) == 0
+    text = capsys.readouterr().out
+    assert f"usage: seqil train --algo {algo}" in text and "--output_dir" in text
+
+
+def test_every_subcommands_help_prints(capsys: pytest.CaptureFixture[str]) -> None:
+    from seqil.cli.main import _build_parser
+
+    parser = _build_parser()
+    commands = next(a for a in parser._actions if a.dest == "command").choices
+    assert main(["train", "--help"]) == 0  # the default learner's options (bc)
+    assert "usage: seqil train --algo bc" in capsys.readouterr().out
+    for name in set(commands) - {"train"}:
+        with pytest.raises(SystemExit) as info:
+            main([name, "--help"])
+        assert info.value.code == 0, name
+        assert f"usage: seqil {name}" in capsys.readouterr().out, name
+
+
+def test_max_eval_examples_has_one_truth(capsys: pytest.CaptureFixture[str]) -> None:
+    """Its help said "(unset: all) (default: 500)"; 0 now means the whole split."""
+    from seqil.algorithms.config import parse_config
+    from seqil.algorithms.imitation.bc import BCConfig
+
+    assert main(["train", "--algo", "bc", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "at most N examples of eval_split (0: all) (default: 500)" in text
+    assert "unset: all) (default: 500" not in text
+    assert parse_config(BCConfig, ["--max-eval-examples", "0"]).max_eval_examples is None
+
+
+def test_rollout_defaults_to_the_single_tasks() -> None:
+    """`seqil rollout --episodes 20` (the README's synopsis) failed on the pooled task."""
+    from seqil.cli.main import _build_parser
+    from seqil.tasks import FAMILY_TASKS
+
+    args = _build_parser().parse_args(["rollout"])
+    tasks = args.tasks.split(",")
+    assert tasks == ["descramble", "ner", "summarize"] and not set(tasks) & FAMILY_TASKS
+
+
+def test_evaluate_without_output_says_nothing_was_written(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    run = tmp_path / "bc"
+    assert main(["train", "--algo", "bc", "--max-steps", "2", "--max-eval-examples", "4",
+                 "--disable-tqdm", "true", "--output-dir", str(run)]) == 0  # fmt: skip
+    capsys.readouterr()
+    assert main(["evaluate", "--model", str(run), "--max-examples", "4"]) == 0
+    out = capsys.readouterr().out
+    assert "report printed only: add --output DIR" in out
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bc"]
+    assert main(["evaluate", "--model", str(run), "--max-examples", "4", "--output", "ev"]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    written = sorted(p.name for p in (tmp_path / "ev").iterdir())
+    assert last == f"report written to ev: {', '.join(written)}"
+    assert "report.json" in written and "error_curves.png" in written

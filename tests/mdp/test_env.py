@@ -8,6 +8,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import seqil  # noqa: F401  (registers the environments)
+from seqil.errors import SeqilError
 from seqil.mdp import ENVIRONMENTS
 
 ENV_IDS = sorted(ENVIRONMENTS)
@@ -149,3 +150,17 @@ def test_the_mask_is_advisory_unless_enforced() -> None:
                 _, _, terminated, truncated, info = env.step(info["optimal_actions"][0])
             assert info["loss"] > 0
         env.close()
+
+
+def test_a_step_after_the_end_raises(env: gymnasium.Env) -> None:
+    """It used to return terminated=False and go on (gymnasium: raise, or keep terminated)."""
+    obs, info = env.reset(seed=3)
+    done = False
+    while not done:
+        obs, reward, terminated, truncated, info = env.step(int(info["optimal_actions"][0]))
+        done = terminated or truncated
+    with pytest.raises(SeqilError, match=r"after the episode ended.*reset\(\)"):
+        env.step(0)
+    obs, info = env.reset(seed=3)
+    env.step(int(info["optimal_actions"][0]))  # a new episode steps again
+    assert env.get_wrapper_attr("tokenizer") is env.unwrapped.tokenizer

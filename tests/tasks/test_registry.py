@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import subprocess
 import sys
+import warnings
 
 import pytest
 
@@ -99,3 +100,49 @@ def test_missing_local_path_is_not_sent_to_the_hub(tmp_path) -> None:
     for source in (str(tmp_path / "nothing.conll"), "./data/x", "a/b/c", tmp_path / "gone"):
         with pytest.raises(SeqilError, match="no such file or directory"):
             get_task("ner").load(source)
+
+
+def test_option_types_are_checked_in_the_python_api() -> None:
+    """`get_task("descramble", bag_constrained="yes please")` used to be accepted (only YAML
+    and the command line checked types)."""
+    cases = [
+        (
+            "descramble",
+            {"bag_constrained": "yes please"},
+            "bag_constrained: expected true or false",
+        ),
+        ("descramble", {"dev_size": "10%"}, "dev_size: expected an integer or a number"),
+        ("descramble", {"max_words": 2.5}, "max_words: expected an integer or None"),
+        ("ner", {"entity_types": "PER"}, r"entity_types: expected Sequence\[str\] or None"),
+        ("summarize", {"lowercase": 1}, "lowercase: expected true or false"),
+    ]
+    for name, options, message in cases:
+        with pytest.raises(SeqilError, match=message):
+            get_task(name, **options)
+    # Values of the right types pass, lists standing in for tuples as JSON gives them.
+    get_task("descramble", dev_size=0.2, max_words=None, bag_constrained=False)
+    get_task("ner", entity_types=["PER"], synthetic_sizes=[4, 2, 2])
+
+
+@pytest.mark.parametrize("name", ["descramble", "ner", "summarize"])
+def test_a_cut_example_is_warned_about_once(name: str) -> None:
+    """A 3,000-word source used to be cut to the length limit without a word."""
+    from seqil.tasks.base import make_dataset
+
+    task = get_task(name, max_source_length=16, max_target_length=16)
+    tokenizer = task.build_tokenizer(task.load(split="train").select(range(8)))
+    words = ["the"] * 3000
+    short = {"descramble": ("of the", "the of"), "ner": ("of the", "O O"),
+             "summarize": ("the of the", "the")}[name]  # fmt: skip
+    long = {"descramble": (" ".join(words), " ".join(words)),
+            "ner": (" ".join(words), " ".join(["O"] * len(words))),
+            "summarize": (" ".join(words), "the")}[name]  # fmt: skip
+    rows = [short, short, long]
+    dataset = make_dataset({"source": [r[0] for r in rows], "target": [r[1] for r in rows],
+                            "references": [[r[1]] for r in rows]})  # fmt: skip
+    with pytest.warns(UserWarning, match=r"1 of 3 examples were longer than max_source_length 16"):
+        encoded = task.encode(dataset, tokenizer)
+    assert len(encoded[2]["input_ids"]) <= 16
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # nothing cut: no warning
+        task.encode(dataset.select(range(2)), tokenizer)
