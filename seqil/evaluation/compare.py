@@ -85,7 +85,10 @@ def compare_reports(
         out = Path(output)
         out.mkdir(parents=True, exist_ok=True)
         tmp_png = out / ".fr_error_curves.tmp.png"
-        plot_curves(dict(zip(labels, reports, strict=True)), tmp_png, with_tf=False)
+        tasks = sorted({str(r.get("task")) for r in reports})
+        splits = sorted({str(r.get("split")) for r in reports})
+        title = f"Free-running error: {', '.join(tasks)}, {', '.join(splits)} split"
+        plot_curves(dict(zip(labels, reports, strict=True)), tmp_png, with_tf=False, title=title)
         os.replace(tmp_png, out / "fr_error_curves.png")
         tmp = out / "compare.md.tmp"
         tmp.write_text(text, encoding="utf-8")

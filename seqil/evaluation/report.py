@@ -306,10 +306,22 @@ def to_markdown(report: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def report_title(report: dict[str, Any]) -> str:
+    """What a report's figures show: the policy (run), its task and the split."""
+    task = report.get("task") or "?"
+    return f"{report.get('model', '?')}: {task}, {report.get('split', '?')} split"
+
+
 def plot_curves(
-    named: dict[str, dict[str, Any]], path: str | os.PathLike[str], *, with_tf: bool = True
+    named: dict[str, dict[str, Any]],
+    path: str | os.PathLike[str],
+    *,
+    with_tf: bool = True,
+    title: str | None = None,
 ) -> None:
-    """Per-position error curves of one or several reports on one PNG."""
+    """Per-position error curves of one or several reports on one PNG. FR is a wide pale
+    line and TF a dashed one with markers drawn above it, so that TF stays visible where it
+    equals FR."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -320,18 +332,26 @@ def plot_curves(
         curves = report["curves"]
         usable = curves["usable_length"] or len(curves["fr"])
         fr = np.array([np.nan if v is None else v for v in curves["fr"][:usable]])
-        (line,) = ax.plot(range(len(fr)), fr, label=f"{name} FR" if len(named) > 1 else "FR")
+        (line,) = ax.plot(
+            range(len(fr)), fr, label=f"{name} FR" if len(named) > 1 else "FR (free running)",
+            linewidth=3.0 if with_tf else 1.6, alpha=0.55 if with_tf else 1.0, zorder=2,
+        )  # fmt: skip
         if with_tf:
             tf = np.array([np.nan if v is None else v for v in curves["tf"][:usable]])
             ax.plot(
-                range(len(tf)), tf, linestyle="--", color=line.get_color(),
-                label=f"{name} TF" if len(named) > 1 else "TF",
+                range(len(tf)), tf, linestyle="--", color=line.get_color(), marker=".",
+                markersize=4, linewidth=1.2, zorder=3,
+                label=f"{name} TF" if len(named) > 1 else "TF (teacher forced)",
             )  # fmt: skip
     ax.set_xlabel("position t")
     ax.set_ylabel("per-token error e(t)")
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
+    if title is None and len(named) == 1:
+        title = report_title(next(iter(named.values())))
+    if title:
+        ax.set_title(title, fontsize="medium")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -350,6 +370,7 @@ def plot_accumulation(report: dict[str, Any], path: str | os.PathLike[str]) -> N
     ax.axhline(0.0, color="grey", linewidth=0.8)
     ax.set_xlabel("length l")
     ax.set_ylabel("ExAccErr_≤l (%)")
+    ax.set_title(report_title(report), fontsize="medium")
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

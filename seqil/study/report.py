@@ -638,12 +638,22 @@ def write_figures(report: dict[str, Any], out_dir: str | Path) -> dict[str, dict
 
     out_dir = Path(out_dir)
     written: dict[str, dict[str, str]] = {}
+    study = report.get("study") or {}
+    tasks = ", ".join(t["name"] for t in study.get("tasks", [])) or "its tasks"
     for condition in report["conditions"]:
+        title = (
+            f"Study {study.get('name', '?')}: {tasks}, {study.get('test_split', 'test')} split "
+            f"({condition['label']})"
+        )
         suffix = (
             "" if condition["train_fraction"] == 1.0 else f"-train-{condition['train_fraction']:g}"
         )
         mine: dict[str, str] = {}
         rows = condition["aggregate"]["learners"]
+        names_all = [r["name"] for r in rows] or list(
+            (condition["profiles"] or {}).get("learners", {})
+        )
+        colors, linestyles = learner_styles(names_all)
         if rows:
             names = [r["name"] for r in rows]
             points = {
@@ -655,26 +665,38 @@ def write_figures(report: dict[str, Any], out_dir: str | Path) -> dict[str, dict
                 for r in rows
             }  # fmt: skip
             row_height = max(0.45, 2.4 / len(names))
+            # Three ticks a panel and wider panels: adjacent panels' end labels collided.
             fig, _ = plot_utils.plot_interval_estimates(
                 points, intervals, metric_names=[LABELS[s] for s in STATISTICS],
                 algorithms=names, xlabel="Normalised score", row_height=row_height,
-                xlabel_y_coordinate=-0.5 / (row_height * len(names)),
+                xlabel_y_coordinate=-0.5 / (row_height * len(names)), colors=colors,
+                max_ticks=3, subfigure_width=4.0,
             )  # fmt: skip
+            fig.suptitle(title, y=1.02)
             mine["aggregates"] = _save(fig, out_dir / f"aggregates{suffix}.png", plt)
         profiles = condition["profiles"]
         if profiles:
             fig, ax = plt.subplots(figsize=(7, 4.5))
             tau = np.array(profiles["tau"])
+            curves = {n: np.array(p["profile"]) for n, p in profiles["learners"].items()}
+            # "τ" would read as Kendall τ, a task metric here: the threshold is s.
             plot_utils.plot_performance_profiles(
-                {n: np.array(p["profile"]) for n, p in profiles["learners"].items()}, tau,
+                curves, tau,
                 performance_profile_cis={
                     n: (np.array(p["low"]), np.array(p["high"]))
                     for n, p in profiles["learners"].items()
                 },
-                ax=ax, xlabel=r"Normalised score ($\tau$)",
-                ylabel=r"Fraction of runs with score $> \tau$",
+                ax=ax, xlabel="Normalised score threshold s",
+                ylabel="Fraction of runs with normalised score > s",
+                colors={n: colors[n] for n in curves},
+                linestyles={n: linestyles[n] for n in curves},
             )  # fmt: skip
-            ax.legend(loc="upper right", fontsize="small")
+            reached = [float(tau[c > 0].max()) for c in curves.values() if (c > 0).any()]
+            if reached:  # the axis ends past the best run, not at 1 when every curve is at 0.3
+                step = float(tau[1] - tau[0]) if len(tau) > 1 else 0.05
+                ax.set_xlim(float(tau.min()), min(float(tau.max()), max(reached) + 3 * step))
+            ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
+            ax.set_title(title, fontsize="medium")
             mine["profiles"] = _save(fig, out_dir / f"profiles{suffix}.png", plt)
         pairs = condition["improvement"]
         if pairs:
@@ -684,9 +706,23 @@ def write_figures(report: dict[str, Any], out_dir: str | Path) -> dict[str, dict
                 {f"{p['x']}|{p['y']}": np.array([p["low"], p["high"]]) for p in pairs},
                 pair_separator="|", ax=ax,
             )  # fmt: skip
+            ax.set_title(title, fontsize="small")
             mine["improvement"] = _save(fig, out_dir / f"improvement{suffix}.png", plt)
         written[str(condition["train_fraction"])] = mine
     return written
+
+
+def learner_styles(names: Sequence[str]) -> tuple[dict[str, Any], dict[str, str]]:
+    """One colour and line style per learner, distinct up to 20 learners (tab20's colours,
+    solid and dashed in turn); the colour-blind palette of 10 recycled its colours."""
+    from matplotlib import colormaps
+
+    palette = colormaps["tab20"].colors
+    order = [*range(0, 20, 2), *range(1, 20, 2)]  # the strong shades first
+    colors = {name: palette[order[i % 20]] for i, name in enumerate(names)}
+    styles = {name: ("solid", "dashed", "dotted")[(i // 2) % 3] if i >= 10 else
+              ("solid" if i % 2 == 0 else "dashed") for i, name in enumerate(names)}  # fmt: skip
+    return colors, styles
 
 
 def _save(fig: Any, path: Path, plt: Any) -> str:

@@ -25,15 +25,26 @@ def main() -> None:
         name = re.sub(r"-seed\d+$", "", path.stem)
         metrics = json.loads(path.read_text(encoding="utf-8"))
         rows[name].append((metrics["span_recall"], metrics["span_precision"]))
-    figure, axis = plt.subplots(figsize=(7, 5))
-    for index, (name, points) in enumerate(sorted(rows.items())):
+    figure, axis = plt.subplots(figsize=(7.6, 5))
+    ordered = sorted(rows.items())
+    for index, (name, points) in enumerate(ordered):
         recall, precision = zip(*points, strict=True)
         marker = "s" if "span" in name else ("^" if name.startswith("bc") else "o")
-        axis.scatter(recall, precision, label=name, marker=marker, color=f"C{index % 10}")
-    axis.set_xlabel("span recall (test, 1,000 sentences)")
+        # A row equal to an earlier one at every seed (bc_iob2 = bc: the IOB2 mask changed no
+        # output) would hide it: hollow markers, later rows larger, and the legend says so.
+        same = [other for other, theirs in ordered[:index] if sorted(theirs) == sorted(points)]
+        label = f"{name} (= {same[0]} at every seed)" if same else name
+        size = 36 + 40 * len(same)
+        axis.scatter(recall, precision, label=label, marker=marker, facecolors="none",
+                     edgecolors=f"C{index % 10}", s=size, linewidths=1.4)  # fmt: skip
+    axis.set_xlabel("span recall")
     axis.set_ylabel("span precision")
-    axis.set_title("WikiANN-en, 314 / 470 steps: one point per seed")
-    axis.legend(fontsize=7, ncol=2)
+    axis.set_title(
+        "Span-oracle study: WikiANN-en, test split (1,000 sentences), 314 / 470 steps;\n"
+        "one point per seed",
+        fontsize="medium",
+    )
+    axis.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     figure.tight_layout()
     figure.savefig(HERE / "precision_recall.png", dpi=120)
 

@@ -418,7 +418,19 @@ def plot(report: dict[str, Any], path: Path) -> None:
         ax.set_xscale("log")
         ax.set_xlabel("demonstrations k")
         ax.set_title(f"{target} ({rows[0]['metric']})")
+        if all(abs(v) < 1e-12 for r in rows for v in r["score"] if v == v):
+            # A flat zero line reads as a plotting fault: say what it means.
+            ax.text(0.5, 0.55, "every initialisation scores 0\nat every k: nothing learnt",
+                    transform=ax.transAxes, ha="center", va="center", fontsize=9,
+                    bbox={"boxstyle": "round", "facecolor": "white", "alpha": 0.9})  # fmt: skip
     axes[0][0].legend(fontsize=8)
+    seeds = max(int(r.get("seeds") or 0) for r in report["rows"])
+    fig.suptitle(
+        f"Few-shot study: {report.get('split', 'test')} split, first "
+        f"{report.get('max_test_examples', '?')} examples per target; mean and 95 % t "
+        f"interval over {seeds} seeds",
+        fontsize="medium",
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

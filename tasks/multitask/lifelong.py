@@ -330,25 +330,46 @@ def to_markdown(report: dict[str, Any]) -> str:
 
 
 def plot(report: dict[str, Any], path: Path) -> None:
+    """The average over the tasks seen after each task, per method: the mean over orders
+    with its 95 % t interval as error bars, each method nudged sideways and drawn in its own
+    style, so that methods level with each other stay visible (shared bands hid them)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    if not report["rows"]:
+    rows = report["rows"]
+    if not rows:
         return
-    fig, ax = plt.subplots(figsize=(5.6, 3.6))
-    for row in report["rows"]:
-        xs = list(range(1, len(row["curve"]) + 1))
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    styles = ["-", "--", ":", "-.", (0, (5, 1))]
+    markers = ["o", "s", "^", "D", "v", "P", "X"]
+    width = 0.24
+    for k, row in enumerate(rows):
+        shift = (k - (len(rows) - 1) / 2) * width / max(1, len(rows) - 1)
+        xs = [t + 1 + shift for t in range(len(row["curve"]))]
         means = [c[0] for c in row["curve"]]
-        ax.plot(xs, means, marker="o", label=row["name"])
         lows, highs = [c[1] for c in row["curve"]], [c[2] for c in row["curve"]]
-        if all(v == v for v in lows):
-            ax.fill_between(xs, lows, highs, alpha=0.15)
+        bars = None
+        if all(v == v and v is not None for v in lows):  # NaN: one order, no interval
+            bars = [[m - lo for m, lo in zip(means, lows, strict=True)],
+                    [hi - m for m, hi in zip(means, highs, strict=True)]]  # fmt: skip
+        ax.errorbar(xs, means, yerr=bars, label=row["name"], linestyle=styles[k % len(styles)],
+                    marker=markers[k % len(markers)], markersize=4, capsize=2, linewidth=1.2,
+                    elinewidth=0.8, alpha=0.9)  # fmt: skip
+    ax.set_xticks(range(1, len(rows[0]["curve"]) + 1))
     ax.set_xlabel("tasks seen")
-    label = METRIC_LABELS.get(report.get("metric", "span_f1"), report.get("metric"))
-    ax.set_ylabel(f"average {label[0].lower() + label[1:]} over the tasks seen ({report['split']})")
-    ax.legend(fontsize=8)
+    metric = report.get("metric", "span_f1")
+    label = METRIC_LABELS.get(metric, metric)
+    ax.set_ylabel(f"average {label[0].lower() + label[1:]} over the tasks seen")
+    orders = max(int(row["orders"]) for row in rows)
+    form = "descrambling, sampled form" if report.get("form") == "sampled" else "NER, lattice"
+    ax.set_title(
+        f"Lifelong IRL ({form}), {report['split']} split\n{orders} task order"
+        f"{'s' if orders != 1 else ''}: mean and 95 % t interval (methods nudged apart)",
+        fontsize="medium",
+    )
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -389,7 +389,19 @@ def plot(report: dict[str, Any], path: Path) -> None:
             ax.bar(xs, means, width, yerr=errors, capsize=2, label=label)
         ax.set_xticks(range(len(experts)), experts)
         ax.set_title(f"pool {pool} ({data['metric']}, test)")
+        top = max([abs(e[r]["mean"] or 0.0) for e in data["experts"].values() for r in labels]
+                  + [1e-9])  # fmt: skip
+        for i, name in enumerate(experts):
+            if all(not data["experts"][name][r]["mean"] for r in labels):
+                # No bar at all reads as a plotting fault: say what it means.
+                ax.text(i, top * 0.08, "0 for every row:\nnothing learnt", ha="center",
+                        va="bottom", fontsize=8)  # fmt: skip
     axes[0][0].legend(fontsize=8)
+    fig.suptitle(
+        "Unlabelled experts: EM vs pooled and labelled BC, test split; mean and 95 % t "
+        "interval over seeds",
+        fontsize="medium",
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
