@@ -66,8 +66,10 @@ def test_launcher_writes_a_learners_run_folder(
     assert _launcher(task)(["--method", method, "--output-dir", str(out), *SMALL]) == 0
     metrics = _check_run_folder(out, task=task, method=method, examples=16)
     assert metrics["train_steps"] == 6  # 48 examples / 16 per batch × 2 epochs
-    printed = capsys.readouterr().out  # the Trainer's log lines, then the metrics JSON
+    # The Trainer's log lines, the metrics JSON, then where the run is (it used to be unsaid).
+    printed, where = capsys.readouterr().out.rstrip("\n").rsplit("\n", 1)
     assert json.loads(printed[printed.index('{\n  "') :]) == metrics
+    assert where == f"run saved in {out} (seqil evaluate --model {out} reports on it)"
     card = (out / "README.md").read_text()
     assert f"trained with `{method}`" in card and f"tasks/{task}/finetune.py" in card
     from transformers import AutoModelForSeq2SeqLM, AutoTokenizer

@@ -15,7 +15,11 @@ def test_training_demo_prints_true_figures_and_writes_reports(
 
     out = tmp_path / "demo"
     results = run_training_demo(epochs=1, output_dir=str(out), eval_examples=16)
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
+    # The libraries' progress bars used to stand above the result (18 lines); seqil's stay.
+    for noise in ("Map:", "Saving the dataset", "Writing model shards", "Loading weights"):
+        assert noise not in captured.err, noise
     # The figures a newcomer reads first: token τ (0 = random order), BLEU, TF / FR / gap.
     for name in ("token_kendall_tau", "bleu", "tf_error", "fr_error", "error_gap"):
         assert name in DEMO_SHOWN and name in printed
