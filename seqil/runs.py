@@ -166,7 +166,11 @@ def check_not_clobbering(config: Any) -> None:
                 f"--resume: {out} holds no run to continue (no metrics.json, no saved "
                 f"{', '.join(PARTIAL_RUN_MARKS)}); drop --resume to start it"
             )
-        saved = read_run_config(out)
+        # A finished run's saved config is what trained it. An unfinished one saved none of
+        # its own (config.seqil.json comes at the end); its rounds / ensemble / EM state
+        # carry the checks that matter there (DAgger refuses other --rounds).
+        finished = (out / "metrics.json").is_file()
+        saved = read_run_config(out) if finished else {}
         changed = changed_options(saved, config) if saved else []
         if changed:
             raise SeqilError(
@@ -174,7 +178,7 @@ def check_not_clobbering(config: Any) -> None:
                 "resume with the run's own options, or pass --overwrite-output-dir to train "
                 "it again"
             )
-        if (out / "metrics.json").is_file():
+        if finished:
             metrics = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
             raise RunFinished(out, metrics)
         return

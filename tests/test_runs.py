@@ -178,3 +178,33 @@ def test_a_corrupt_weights_file_is_named(
     code = main(["evaluate", "--model", str(broken), "--max-examples", "4"])
     err = _one_line_error(capsys, code)
     assert f"{weights}: not a valid safetensors weights file" in err
+
+
+def _family_flags(algo: str) -> list[str]:
+    from seqil.algorithms import FAMILY_ALGORITHMS
+
+    root = Path(__file__).resolve().parents[1] / "tasks" / "multitask" / "families"
+    if algo == "em_mixture":
+        return ["--family", str(root / "pool_smoke.yaml")]
+    if algo == "elirl":
+        return ["--family", str(root / "lifelong_smoke.yaml")]
+    return ["--family", str(root / "smoke.yaml")] if algo in FAMILY_ALGORITHMS else []
+
+
+def _all_learners() -> list[str]:
+    from seqil.algorithms import list_algorithms
+
+    return list_algorithms()
+
+
+@pytest.mark.parametrize("algo", _all_learners())
+def test_every_learner_is_guarded(
+    algo: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The guard is one function every learner calls before any work: `--resume` with
+    nothing to resume is refused at once, by every learner, and nothing is written."""
+    out = tmp_path / "none"
+    code = main(["train", "--algo", algo, *_family_flags(algo), "--output-dir", str(out),
+                 "--resume"])  # fmt: skip
+    assert "holds no run to continue" in _one_line_error(capsys, code)
+    assert not out.exists()

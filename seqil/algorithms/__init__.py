@@ -79,7 +79,12 @@ def get_algorithm(name: str) -> tuple[type, Callable[[Any], dict[str, float]]]:
         raise UnknownNameError("algorithm", name, ALGORITHMS)
     module_name, config_name = ALGORITHMS[name]
     module = importlib.import_module(module_name)
-    return getattr(module, config_name), _leave_finished_runs(module.train)
+    if name not in _GUARDED:  # one wrapper per learner: get_algorithm(x) is get_algorithm(x)
+        _GUARDED[name] = _leave_finished_runs(module.train)
+    return getattr(module, config_name), _GUARDED[name]
+
+
+_GUARDED: dict[str, Callable[[Any], Any]] = {}
 
 
 def _leave_finished_runs(train: Callable[[Any], dict[str, float]]) -> Callable[[Any], Any]:

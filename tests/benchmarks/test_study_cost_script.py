@@ -34,4 +34,7 @@ def test_a_cell_runs_its_recipe_from_the_init(cost, tmp_path: Path) -> None:
     joined = " ".join(cmd)
     assert "--config tasks/ner/configs/bc_gail.yaml" in joined
     assert "--max-steps 40" in joined and f"--model {tmp_path / 'init-bc'}" in joined
-    assert "--max-train-examples 2000" in joined and "--resume" in joined
+    # --resume only once the cell holds a run (it refuses an empty folder).
+    assert "--max-train-examples 2000" in joined and "--resume" not in joined
+    (tmp_path / "bc_gail" / "rounds").mkdir(parents=True)
+    assert "--resume" in cost.cell_command(args, "bc_gail", tmp_path / "bc_gail", None)

@@ -309,8 +309,14 @@ def test_train_evaluate_and_resume_through_the_cli(tmp_path: Path, capsys, monke
             "--output", str(report)]  # fmt: skip
     assert main(argv) == 0 and (report / "report.json").is_file()
 
-    # --resume: the finished members are loaded, none retrained; same q, same policy.
+    # --resume on the finished run: nothing trains and nothing is rewritten.
     trained.clear()
+    assert main(["train", "--algo", "dril", "--output-dir", str(out), *TINY, "--resume"]) == 0
+    assert trained == []
+    assert json.loads((out / "ensemble" / "manifest.json").read_text()) == manifest
+    # Killed after the ensemble (no metrics.json): the finished members are loaded, none
+    # retrained; same q, same policy.
+    (out / "metrics.json").unlink()
     assert main(["train", "--algo", "dril", "--output-dir", str(out), *TINY, "--resume"]) == 0
     assert trained == []
     assert json.loads((out / "ensemble" / "manifest.json").read_text()) == manifest
@@ -323,6 +329,7 @@ def test_train_evaluate_and_resume_through_the_cli(tmp_path: Path, capsys, monke
     partial["members"] = partial["members"][:1]
     partial["threshold"] = None
     (out / "ensemble" / "manifest.json").write_text(json.dumps(partial))
+    (out / "metrics.json").unlink()  # a run killed mid-ensemble never finished
     assert main(["train", "--algo", "dril", "--output-dir", str(out), *TINY, "--resume"]) == 0
     assert trained == [1]
     again = _members(out)
@@ -334,6 +341,9 @@ def test_train_evaluate_and_resume_through_the_cli(tmp_path: Path, capsys, monke
     capsys.readouterr()
     argv = ["train", "--algo", "dril", "--output-dir", str(out), *TINY, "--resume",
             "--ensemble-epochs", "2"]  # fmt: skip
+    assert main(argv) == 2  # the finished run: its saved config refuses the change
+    assert "ensemble_epochs: 1.0 → 2.0" in capsys.readouterr().err
+    (out / "metrics.json").unlink()  # unfinished: the ensemble's manifest refuses it
     assert main(argv) == 2
     assert "epochs=1.0 (now 2.0)" in capsys.readouterr().err
     trained.clear()
