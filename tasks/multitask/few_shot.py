@@ -387,7 +387,7 @@ def _with_interval(stat: list[float]) -> str:
 
 def _lines(rows: list[dict[str, Any]]) -> list[tuple[str, str]]:
     """The (initialisation, adaptation setting) pairs of ``rows``, in METHODS order."""
-    pairs = {(r["method"], r["setting"]) for r in rows}
+    pairs = {(r["method"], r.get("setting", "")) for r in rows}  # older reports: no setting
     return sorted(pairs, key=lambda pair: (METHODS.index(pair[0]), pair[1]))
 
 
@@ -407,7 +407,7 @@ def plot(report: dict[str, Any], path: Path) -> None:
         rows = [r for r in report["rows"] if r["target"] == target]
         pairs = _lines(rows)
         for method, tag in pairs:
-            mine = sorted((r for r in rows if (r["method"], r["setting"]) == (method, tag)),
+            mine = sorted((r for r in rows if (r["method"], r.get("setting", "")) == (method, tag)),
                           key=lambda r: r["shots"])  # fmt: skip
             several = sum(m == method for m, _ in pairs) > 1
             ks = [r["shots"] for r in mine]
@@ -427,8 +427,8 @@ def plot(report: dict[str, Any], path: Path) -> None:
     seeds = max(int(r.get("seeds") or 0) for r in report["rows"])
     fig.suptitle(
         f"Few-shot study: {report.get('split', 'test')} split, first "
-        f"{report.get('max_test_examples', '?')} examples per target; mean and 95 % t "
-        f"interval over {seeds} seeds",
+        f"{report.get('max_test_examples', '?')} examples per target; "
+        + (f"mean and 95 % t interval over {seeds} seeds" if seeds > 1 else "one seed"),
         fontsize="medium",
     )
     fig.tight_layout()

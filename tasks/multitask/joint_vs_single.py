@@ -294,7 +294,13 @@ def plot(report: dict[str, Any], path: Path) -> None:
             ax.plot([i - 0.3, i + 0.3], [e["trivial"]] * 2, color="tab:red", lw=1)
     ax.set_xticks(range(len(tasks)), tasks, rotation=20, ha="right")
     ax.set_ylabel("test score (span F1 / token Kendall τ)")
-    ax.set_title("joint vs single at equal total steps (mean, 95 % t CI; red: trivial)")
+    family = Path(str(report.get("family", "?"))).stem
+    label = report.get("joint_label") or "joint"
+    ax.set_title(
+        f"Joint study ({family}): {label} vs single at equal total steps, test split\n"
+        f"(first {report.get('max_test_examples', '?')} examples; mean, 95 % t CI; red: trivial)",
+        fontsize="medium",
+    )
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
