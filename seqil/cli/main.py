@@ -101,6 +101,11 @@ def _build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     evaluate.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     evaluate.add_argument(
+        "--floors", action="store_true",
+        help="also score the task's strongest floor (lookup tagger, position sort, lead-k; "
+        "fitted on the run's training split) and its trivial one on the same rows, first",
+    )  # fmt: skip
+    evaluate.add_argument(
         "--trust-remote-code", action="store_true", help="run code shipped with a hub model"
     )
     evaluate.set_defaults(func=_cmd_evaluate)
@@ -362,11 +367,29 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     import time
 
     started = time.time()
+    floors = None
+    if args.floors:
+        from pathlib import Path
+
+        from seqil.runs import LIFELONG_FILE, MIXTURE_FILE, read_run_config
+        from seqil.study.baselines import HEADLINE, measure_floors
+
+        saved = read_run_config(args.model)
+        if any((Path(args.model) / f).is_file() for f in (LIFELONG_FILE, MIXTURE_FILE)) or (
+            saved.get("task") not in HEADLINE
+        ):
+            raise SeqilError(
+                f"--floors needs a run of one of the tasks {', '.join(sorted(HEADLINE))} "
+                f"(its saved task and data); {args.model} is not one"
+            )
+        if args.task or args.data or args.dataset or options:
+            raise SeqilError("--floors scores the run's own task and data: drop the overrides")
+        floors = measure_floors(args.model, split=args.split, max_examples=args.max_examples)
     report = run_evaluation(
         args.model, task=args.task, data=args.data, dataset=args.dataset, split=args.split,
         beams=beams, max_examples=args.max_examples, output=args.output,
         teacher=args.teacher, task_options=options, batch_size=args.batch_size,
-        min_count=args.min_count, trust_remote_code=args.trust_remote_code,
+        min_count=args.min_count, trust_remote_code=args.trust_remote_code, floors=floors,
     )  # fmt: skip
     print(to_markdown(report))
     if args.output:

@@ -193,8 +193,13 @@ def run_evaluation(
     min_count: int = 10,
     trust_remote_code: bool = False,
     progress: bool = True,
+    floors: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Evaluate a saved policy on a split and (with ``output``) write the report folder.
+
+    ``floors`` (``seqil.study.baselines.measure_floors`` of the same run and rows, which
+    ``seqil evaluate --floors`` computes) is kept in the report and shown first in its
+    Markdown: the strongest policy that learns nothing, beside the trivial one.
 
     The task, its options and the data default to those saved with a seqil run
     (``config.seqil.json``), so ``run_evaluation("runs/dagger")`` evaluates a run on the
@@ -275,6 +280,8 @@ def run_evaluation(
     origins = per_origin_metrics(the_task, tokenizer, raw, result.outputs, result.references)
     if origins is not None:
         report["per_origin"] = origins  # a pooled task's split: each hidden expert apart
+    if floors is not None:
+        report["floors"] = floors
     report["seconds"] = time.perf_counter() - started
     if output:
         write_report(report, result.records, output)

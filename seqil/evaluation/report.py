@@ -247,6 +247,7 @@ def to_markdown(report: dict[str, Any]) -> str:
         )
         + ".",
         "",
+        *_floor_lines(report),
         "| figure | value |",
         "|---|---|",
     ]
@@ -304,6 +305,27 @@ def to_markdown(report: dict[str, Any]) -> str:
             f"{_fmt(row['acc_err'])} | {_fmt(row['ex_acc_err'])} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _floor_lines(report: dict[str, Any]) -> list[str]:
+    """The floors first (``seqil evaluate --floors``): the policy's headline metric beside
+    the strongest policy that learns nothing and the trivial one, on the same rows."""
+    floors = report.get("floors")
+    if not floors:
+        return []
+    metric = floors["metric"]
+    policy = report["metrics"]["greedy"].get(metric)
+    lines = [f"| floors ({metric}, same {floors['examples']} examples) | {metric} |", "|---|---|"]
+    for key, what in (("strongest", "strongest floor"), ("trivial", "trivial floor")):
+        entry = floors.get(key)
+        if entry:
+            lines.append(f"| {what}: {entry['name']} | {_fmt(entry['metrics'].get(metric))} |")
+    lines += [f"| **this policy** (greedy) | {_fmt(policy)} |", ""]
+    strongest = (floors.get("strongest") or {}).get("metrics", {}).get(metric)
+    if policy is not None and strongest is not None and policy <= strongest:
+        lines += ["The policy is not above the strongest floor: it has not learnt the task "
+                  "beyond what counting the training split gives.", ""]  # fmt: skip
+    return lines
 
 
 def report_title(report: dict[str, Any]) -> str:

@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -322,3 +323,185 @@ def normalise(score: float, random: float, oracle: float) -> float:
             "this metric cannot be normalised on this task; choose another metric"
         )
     return (score - random) / span
+
+
+# ---------------------------------------------------------------------- strongest floors
+# The strongest policy that learns nothing beyond counting the training split (issue 32:
+# BC below a lookup table has not learnt its task, whatever a comparison on it says). Each
+# is fitted on the training split only and acts in the policy's own action space: tags, the
+# encoded bag, the encoded source's first tokens.
+
+
+@dataclass(frozen=True)
+class LookupTagger:
+    """NER's floor: each word gets its form's most frequent training tag, backing off to
+    the lower-cased form, then ``O``; the sequence is then repaired to valid IOB2 by the
+    tags' types: a run of adjacent words of one type is one entity (``B-X I-X …``). Ties go
+    to the tag first in sorted order.
+
+    The repair by runs is the stronger of the two readings of "repair" (WikiANN-en test,
+    fitted on its 20,000 training sentences: span F1 0.185; keeping each looked-up ``B-``,
+    which splits a multi-word name whose words were each seen first in a name, 0.160)."""
+
+    by_form: dict[str, str]
+    by_lower: dict[str, str]
+
+    @classmethod
+    def fit(cls, sources: Iterable[str], targets: Iterable[str]) -> LookupTagger:
+        from collections import Counter, defaultdict
+
+        forms: dict[str, Counter] = defaultdict(Counter)
+        lowers: dict[str, Counter] = defaultdict(Counter)
+        for source, target in zip(sources, targets, strict=True):
+            words, tags = source.split(), target.split()
+            if len(words) != len(tags):
+                raise SeqilError(f"{len(words)} words but {len(tags)} tags in {source!r}")
+            for word, tag in zip(words, tags, strict=True):
+                forms[word][tag] += 1
+                lowers[word.lower()][tag] += 1
+
+        def best(counts: dict[str, Counter]) -> dict[str, str]:
+            return {w: min(c, key=lambda t: (-c[t], t)) for w, c in counts.items()}
+
+        return cls(best(forms), best(lowers))
+
+    def tag(self, words: Sequence[str]) -> list[str]:
+        out, previous = [], None
+        for word in words:
+            tag = self.by_form.get(word) or self.by_lower.get(word.lower()) or "O"
+            kind = None if tag == "O" else tag.split("-", 1)[-1]
+            out.append("O" if kind is None else ("I-" if kind == previous else "B-") + kind)
+            previous = kind
+        return out
+
+
+@dataclass(frozen=True)
+class PositionSort:
+    """Descrambling's floor: each token of the bag goes by its mean relative position
+    j / (n − 1) in the training targets (0.5 in a one-token target); tokens never seen in a
+    training target (``<unk>`` among them) keep their source positions, and the seen ones
+    fill the other positions in order of their means (source order among equal means)."""
+
+    mean_position: dict[int, float]
+
+    @classmethod
+    def fit(cls, targets: Iterable[Sequence[int]], unk_id: int | None = None) -> PositionSort:
+        from collections import defaultdict
+
+        sums: dict[int, list[float]] = defaultdict(lambda: [0.0, 0.0])
+        for target in targets:
+            n = len(target)
+            for j, token in enumerate(target):
+                cell = sums[int(token)]
+                cell[0] += j / (n - 1) if n > 1 else 0.5
+                cell[1] += 1.0
+        means = {t: s / c for t, (s, c) in sums.items() if t != unk_id}
+        return cls(means)
+
+    def order(self, source: Sequence[int]) -> list[int]:
+        source = [int(t) for t in source]
+        seen = [i for i, t in enumerate(source) if t in self.mean_position]
+        ranked = sorted(seen, key=lambda i: (self.mean_position[source[i]], i))
+        out = list(source)
+        for slot, index in zip(seen, ranked, strict=True):
+            out[slot] = source[index]
+        return out
+
+
+def lead(sources: Sequence[Sequence[int]], k: int) -> list[list[int]]:
+    """lead-k, the one definition: the first k tokens of each encoded source (what a policy
+    that copies the opening words can emit; a word outside the vocabulary is ``<unk>`` for
+    it as for any policy)."""
+    return [list(s[:k]) for s in sources]
+
+
+#: The k that lead-k tries on the dev split (and the training summaries' mean length).
+LEAD_GRID = (5, 10, 15, 20, 25, 30, 40, 50)
+
+
+def strongest_floor(
+    task: Any, tokenizer: Any, train_raw: Any, dev_raw: Any, raw: Any, encoded: Any, metric: str
+) -> dict[str, Any] | None:
+    """The task's strongest floor (above), fitted on ``train_raw`` (lead-k's k chosen on
+    ``dev_raw`` by ``metric``), scored on ``raw`` / ``encoded`` as ``score_outputs`` scores
+    a policy. ``{"name", "metrics", "fit"}``, or None for a task without one."""
+    from seqil.mdp.batching import strip_reference
+
+    kind = getattr(task, "kind", task.name)
+    eos, pad = int(tokenizer.eos_token_id), int(tokenizer.pad_token_id)
+
+    def ids(column: Any) -> list[list[int]]:
+        return [strip_reference(x, eos, pad) for x in column]
+
+    references, sources = ids(encoded["labels"]), ids(encoded["input_ids"])
+    if kind == "ner":
+        tagger = LookupTagger.fit(train_raw["source"], train_raw["target"])
+        outputs = []
+        for source, reference in zip(raw["source"], references, strict=True):
+            tags = tagger.tag(source.split()[: len(reference)])  # the words the policy sees
+            outputs.append([int(t) for t in tokenizer.convert_tokens_to_ids(tags)])
+        name, fit = (
+            "lookup tagger (most frequent training tag per word)",
+            {"forms": len(tagger.by_form)},
+        )
+    elif kind == "descramble":
+        train = task.encode(train_raw, tokenizer)
+        sorter = PositionSort.fit(ids(train["labels"]), tokenizer.unk_token_id)
+        outputs = [sorter.order(s) for s in sources]
+        name, fit = (
+            "position sort (mean relative training position)",
+            {"tokens": len(sorter.mean_position)},
+        )
+    elif kind == "summarize":
+        dev = task.encode(dev_raw, tokenizer)
+        dev_refs, dev_sources = ids(dev["labels"]), ids(dev["input_ids"])
+        mean_length = max(1, round(float(np.mean([len(r[0].split()) for r in
+                                                   train_raw["references"]]))))  # fmt: skip
+        grid = sorted({*LEAD_GRID, mean_length})
+        on_dev = {
+            k: score_outputs(task, tokenizer, dev_raw, lead(dev_sources, k), dev_refs)[metric]
+            for k in grid
+        }
+        k = max(grid, key=lambda g: (on_dev[g], -g))
+        outputs = lead(sources, k)
+        name, fit = (
+            f"lead-{k} (first {k} source tokens; k chosen on dev)",
+            {"k": k, "dev": {str(g): float(v) for g, v in on_dev.items()}},
+        )
+    else:
+        return None
+    return {"name": name, "metrics": score_outputs(task, tokenizer, raw, outputs, references),
+            "fit": fit}  # fmt: skip
+
+
+def measure_floors(
+    run_dir: str | Path, *, split: str = "test", max_examples: int | None = None
+) -> dict[str, Any]:
+    """A run's floors on ``split``: the strongest (``strongest_floor``, fitted on the run's
+    own training split, ``max_train_examples`` included; dev only for lead-k's k) and the
+    weak trivial one (``TRIVIAL``), each ``{"name", "metrics"}`` or None, and ``metric``."""
+    from seqil.mdp.batching import strip_reference
+
+    loaded = load_test_split(run_dir, split, max_examples)
+    task, tokenizer, raw, encoded = (loaded[k] for k in ("task", "tokenizer", "raw", "encoded"))
+    saved = loaded["saved"]
+    train = task.load(loaded["source"], split="train")
+    if saved.get("max_train_examples"):
+        train = task.head(train, int(saved["max_train_examples"]))
+    dev = task.load(loaded["source"], split="validation") if task.name == "summarize" else None
+    metric = HEADLINE.get(task.name, task.metric_names[0])
+    strongest = strongest_floor(task, tokenizer, train, dev, raw, encoded, metric)
+    eos, pad = int(tokenizer.eos_token_id), int(tokenizer.pad_token_id)
+    references = [strip_reference(x, eos, pad) for x in encoded["labels"]]
+    sources = [strip_reference(x, eos, pad) for x in encoded["input_ids"]]
+    made = TRIVIAL[task.name](loaded, references, sources) if task.name in TRIVIAL else None
+    trivial = None
+    if made is not None:
+        trivial = {"name": made[0],
+                   "metrics": score_outputs(task, tokenizer, raw, made[1], references)}  # fmt: skip
+    return {"metric": metric, "split": split, "examples": len(raw), "strongest": strongest,
+            "trivial": trivial}  # fmt: skip
+
+
+#: The metric each task's floors are judged by (the studies' headline metrics).
+HEADLINE = {"ner": "span_f1", "descramble": "token_kendall_tau", "summarize": "rougeL"}
