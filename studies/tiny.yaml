@@ -12,6 +12,7 @@ max_test_examples: 16
 bootstrap_reps: 200
 profile_reps: 100
 anchor_seeds: 2
+rank_unlearnt: true # 4 steps learn nothing: rank anyway, to exercise the report and figures
 options:            # every cell's `seqil train` options (equal steps)
   max_steps: 4
   max_train_examples: 64

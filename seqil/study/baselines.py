@@ -82,6 +82,13 @@ def study_anchors(
             }
             if cached.get(key, {}).get("signature") == signature:
                 anchors[key] = cached[key]
+                if "strongest" not in anchors[key] and _has_tokenizer(run):
+                    # Cached before the strongest floors existed: measure them alone.
+                    log(f"measuring the strongest floor of {key} ...")
+                    anchors[key] = {**anchors[key], "strongest": measure_floors(
+                        run, split=config.test_split, max_examples=config.max_test_examples
+                    )["strongest"]}  # fmt: skip
+                    changed = True
                 continue
             log(f"measuring the normalisation anchors of {key} (random, oracle, trivial) ...")
             started = time.perf_counter()
@@ -99,6 +106,11 @@ def study_anchors(
              "anchors": {**cached, **anchors}},
         )  # fmt: skip
     return anchors
+
+
+def _has_tokenizer(run: Path) -> bool:
+    """Whether ``run`` still holds its tokenizer (an exported study's records do not)."""
+    return (run / "tokenizer").is_dir() or (run / "tokenizer.json").is_file()
 
 
 def _run_signature(run: Path) -> dict[str, Any]:
@@ -159,8 +171,10 @@ def measure_anchors(
     oracle's and the task's trivial policy's on a run's test split.
 
     Returns ``{"examples", "random": {metric: value}, "random_seeds": [...], "oracle": {...},
-    "trivial": {"name", "metrics"} or None, "reference": the same or None}`` — the trivial
-    policy is BC's floor, the reference policy (lead-k for summaries) is printed beside it.
+    "trivial": {"name", "metrics"} or None, "reference": the same or None, "strongest":
+    the strongest floor (``strongest_floor``) or None}`` — the strongest floor gates "has
+    BC learnt the task?", the trivial one is shown beside it, the reference policy (lead-k of
+    the mean summary length) is printed too.
     """
     import datasets
     import torch
@@ -204,8 +218,9 @@ def measure_anchors(
                 "name": name,
                 "metrics": score_outputs(task, tokenizer, raw, outputs, references),
             }
+    strongest = measure_floors(run_dir, split=split, max_examples=max_examples)["strongest"]
     return {"examples": len(raw), "random": random_mean, "random_seeds": per_seed,
-            "oracle": oracle, **policies}  # fmt: skip
+            "oracle": oracle, **policies, "strongest": strongest}  # fmt: skip
 
 
 def score_outputs(

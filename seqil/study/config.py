@@ -40,7 +40,7 @@ _TOP_FIELDS = {
     "name", "output_dir", "tasks", "learners", "seeds", "options", "train_fraction", "jobs",
     "threads", "test_split", "max_test_examples", "bootstrap_reps", "profile_reps",
     "improvement_reps",
-    "bootstrap_seed", "anchor_seeds", "learnt_margin",
+    "bootstrap_seed", "anchor_seeds", "learnt_margin", "rank_unlearnt",
 }  # fmt: skip
 _TASK_FIELDS = {
     "task", "data", "task_options", "metric", "config_dir", "options", "learner_options",
@@ -134,6 +134,9 @@ class StudyConfig:
     bootstrap_seed: int = 0
     anchor_seeds: int = 3
     learnt_margin: float = 0.05
+    rank_unlearnt: bool = False
+    """Rank and aggregate a task where BC is not above its strongest floor anyway (a smoke
+    study of the harness, whose numbers mean nothing); by default such a task ranks nothing."""
     path: str | None = None
 
     def task(self, name: str) -> TaskSpec:
@@ -344,11 +347,18 @@ def parse_study(raw: Any, *, source: str = "study", **overrides: Any) -> StudyCo
         bootstrap_seed=_integer(raw.get("bootstrap_seed", 0), "bootstrap_seed", fail, 0),
         anchor_seeds=_integer(raw.get("anchor_seeds", 3), "anchor_seeds", fail, 1),
         learnt_margin=float(margin),
+        rank_unlearnt=_boolean(raw.get("rank_unlearnt", False), "rank_unlearnt", fail),
         path=source,
     )
 
 
 # ---------------------------------------------------------------------- field checks
+def _boolean(value: Any, where: str, fail: Any) -> bool:
+    if not isinstance(value, bool):
+        raise fail(where, f"expected true or false, got {value!r}")
+    return value
+
+
 def _string(value: Any, where: str, fail: Any) -> str:
     if not isinstance(value, str) or not value.strip():
         raise fail(where, f"expected a non-empty string, got {value!r}")

@@ -6,9 +6,11 @@ each share of the demonstrations (docs/design.md §11.1):
 - per task: raw and normalised scores of every learner, the mean, median, interquartile
   mean (IQM) and optimality gap over seeds with stratified-bootstrap 95 % intervals;
 - whether behaviour cloning has learnt each task (every BC seed above the random and the
-  trivial policy, mean normalised score at least ``learnt_margin``) and BC's exposure gap
-  FR − TF with a t interval over seeds — the study rule of §11: comparisons mean little
-  where BC has not learnt the task;
+  trivial policy, mean normalised score at least ``learnt_margin``, and, where measured,
+  above the task's strongest floor beyond noise, paired over seeds) and BC's exposure gap
+  FR − TF with a t interval over seeds — the study rule of §11: a task where BC is not
+  above its strongest floor ranks nothing (``rank_unlearnt`` overrides that for a smoke
+  study);
 - aggregated over tasks on normalised scores: mean, median, IQM and optimality gap with
   stratified-bootstrap intervals (rliable: Agarwal et al. 2021, "Deep RL at the Edge of the
   Statistical Precipice"), performance profiles (the share of runs above each normalised
@@ -218,6 +220,10 @@ def _condition(
         trivial_score = None
         if trivial and task.metric in trivial["metrics"]:
             trivial_score = float(trivial["metrics"][task.metric])
+        strongest = anchor.get("strongest")
+        strongest_score = None
+        if strongest and task.metric in strongest["metrics"]:
+            strongest_score = float(strongest["metrics"][task.metric])
         reference = anchor.get("reference")
         reference_score = None
         if reference and task.metric in reference["metrics"]:
@@ -230,6 +236,9 @@ def _condition(
             "reference": None if reference_score is None else
             {"name": reference["name"], "score": reference_score,
              "normalised": normalise(reference_score, random_score, oracle_score)},
+            "strongest": None if strongest_score is None else
+            {"name": strongest["name"], "score": strongest_score,
+             "normalised": normalise(strongest_score, random_score, oracle_score)},
             "examples": anchor.get("examples"), "run": anchor.get("run"),
         }  # fmt: skip
         anchor_digest = anchor.get("signature", {}).get("tokenizer_digest")
@@ -284,7 +293,14 @@ def _condition(
 
     # Aggregate over the tasks: every learner on the same tasks, each with the seeds it
     # finished on all of them (rliable wants [runs, tasks] per learner).
-    task_names = [t["name"] for t in tasks_out if t["anchors"] is not None]
+    # A task where BC is not above its strongest floor ranks nothing (it is listed, with
+    # the verdict, but left out of the aggregates).
+    def ranked(t: dict[str, Any]) -> bool:
+        check = t["bc_check"]
+        unlearnt = check is not None and check.get("strongest") is not None and not check["learnt"]
+        return t["anchors"] is not None and (config.rank_unlearnt or not unlearnt)
+
+    task_names = [t["name"] for t in tasks_out if ranked(t)]
     matrices: dict[str, np.ndarray] = {}
     seeds_used: dict[str, list[int]] = {}
     excluded: dict[str, str] = {}
@@ -381,8 +397,21 @@ def _bc_check(bc: dict[str, Any], anchors: dict[str, Any], margin: float) -> dic
         floor = max(floor, trivial["normalised"])
     norm = bc["normalised"]
     learnt = bool(min(norm) > floor and float(np.mean(norm)) >= margin)
+    strongest = None
+    if anchors.get("strongest") is not None:
+        # Paired over seeds: the floor is one deterministic score, BC one per seed.
+        best = anchors["strongest"]
+        diffs = [float(v) - best["score"] for v in bc["raw"]]
+        interval = t_interval(diffs)
+        beyond = bool(interval[0] > 0) if interval is not None else bool(min(diffs) > 0)
+        strongest = {"name": best["name"], "score": best["score"],
+                     "difference": float(np.mean(diffs)),
+                     "low": interval[0] if interval else None,
+                     "high": interval[1] if interval else None, "beyond_noise": beyond}  # fmt: skip
+        learnt = learnt and beyond
     return {
         "learnt": learnt,
+        "strongest": strongest,
         "floor_normalised": floor,
         "floor_policy": trivial["name"] if trivial is not None and floor > 0 else "random policy",
         "mean_normalised": float(np.mean(norm)),
@@ -515,9 +544,15 @@ def _condition_markdown(
     tasks = [t for t in condition["tasks"] if t["anchors"] is not None]
     if not tasks:
         return [*lines, "No finished cell yet.", ""]
-    lines += ["### Anchors", "", "| task | metric | random policy | trivial policy (BC's floor) "
-              "| reference policy (not a gate) | oracle | examples |",
-              "|---|---|---|---|---|---|---|"]  # fmt: skip
+    strong = any(t["anchors"].get("strongest") for t in tasks)
+    if strong:  # the strongest floor first: BC's gate; the weak trivial one beside it
+        lines += ["### Anchors", "", "| task | metric | strongest floor (BC's gate) | trivial "
+                  "policy | reference policy (not a gate) | random policy | oracle | examples |",
+                  "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    else:
+        lines += ["### Anchors", "", "| task | metric | random policy | trivial policy (BC's "
+                  "floor) | reference policy (not a gate) | oracle | examples |",
+                  "|---|---|---|---|---|---|---|"]  # fmt: skip
 
     def shown(policy: dict[str, Any] | None) -> str:
         if policy is None:
@@ -527,6 +562,11 @@ def _condition_markdown(
 
     for task in tasks:
         a = task["anchors"]
+        if strong:
+            lines.append(f"| {task['name']} | {task['metric']} | {shown(a.get('strongest'))} | "
+                         f"{shown(a['trivial'])} | {shown(a.get('reference'))} | "
+                         f"{a['random']:.4g} | {a['oracle']:.4g} | {a['examples']} |")  # fmt: skip
+            continue
         lines.append(f"| {task['name']} | {task['metric']} | {a['random']:.4g} | "
                      f"{shown(a['trivial'])} | {shown(a.get('reference'))} | "
                      f"{a['oracle']:.4g} | {a['examples']} |")  # fmt: skip
@@ -554,6 +594,14 @@ def _condition_markdown(
             verdict = "beyond noise" if gap["beyond_noise"] else "NOT beyond noise"
             gap_text = f"{gap['mean']:+.4f} [{gap['low']:+.4f}, {gap['high']:+.4f}] {verdict}"
         verdict = "yes" if check["learnt"] else "**NO**: comparisons on this task say little"
+        best = check.get("strongest")
+        if best is not None:
+            if not check["learnt"]:
+                verdict = f"**NO**: BC has not learnt {task['name']}: no learner comparison"
+            span = (f" [{best['low']:+.4f}, {best['high']:+.4f}]" if best["low"] is not None
+                    else " (one seed)")  # fmt: skip
+            verdict += (f"; BC − {best['name']} ({best['score']:.4g}): "
+                        f"{best['difference']:+.4f}{span}")  # fmt: skip
         lines.append(
             f"| {task['name']} | {bc['raw_mean']:.4g} ± {bc['raw_std']:.2g} | "
             f"{check['mean_normalised']:.3f}, {check['min_normalised']:.3f} | "
@@ -561,8 +609,21 @@ def _condition_markdown(
             f"{check['margin']:g} | {verdict} | {gap_text} |"
         )
     lines.append("")
+    if strong:
+        lines += ["Where the strongest floor is measured, BC has learnt a task only if its "
+                  "paired difference from that floor over seeds (95 % t interval) is above 0; "
+                  "a task where it is not ranks nothing and is left out of the aggregates.",
+                  ""]  # fmt: skip
 
     for task in tasks:
+        check = task["bc_check"]
+        unlearnt = check is not None and check.get("strongest") is not None and not check["learnt"]
+        if unlearnt and not study.get("rank_unlearnt"):
+            lines += [f"### {task['name']} ({task['metric']})", "",
+                      f"BC has not learnt {task['name']}: no learner comparison (BC is not "
+                      f"above {check['strongest']['name']} beyond noise). The cells' raw scores "
+                      "are in report.json.", ""]  # fmt: skip
+            continue
         lines += [f"### {task['name']} ({task['metric']})", "",
                   "| learner | seeds | raw mean ± std | normalised mean | median | IQM | "
                   "optimality gap | steps (all / policy) | TF / FR error |",

@@ -263,3 +263,41 @@ def test_figures_are_written(tmp_path: Path) -> None:
     for name in written["1.0"].values():
         data = (tmp_path / name).read_bytes()
         assert data.startswith(b"\x89PNG") and len(data) > 5000
+
+
+def test_the_strongest_floor_gates_and_an_unlearnt_task_ranks_nothing(tmp_path: Path) -> None:
+    """BC above the trivial policy is not enough: descrambling's BC (0.40–0.44) is below a
+    position sort at 0.45 at every seed, so descrambling ranks nothing and the aggregate is
+    over the learnt tasks alone; NER's BC is above its lookup tagger (0.01) beyond noise
+    but still fails the trivial check, so neither task is ranked."""
+    from seqil.study.report import _bc_check
+
+    config, cells, anchors = fake_study(tmp_path)
+    anchors["descramble"]["strongest"] = {"name": "position sort", "metrics":
+                                          {"token_kendall_tau": 0.45}}  # fmt: skip
+    anchors["ner"]["strongest"] = {"name": "lookup tagger", "metrics": {"span_f1": 0.01}}
+    report = build_report(config, cells, anchors)
+    (condition,) = report["conditions"]
+    descramble, ner = condition["tasks"]
+    check = descramble["bc_check"]
+    assert check["learnt"] is False and check["strongest"]["beyond_noise"] is False
+    assert check["strongest"]["difference"] == pytest.approx(0.42 - 0.45)
+    low, high = check["strongest"]["low"], check["strongest"]["high"]
+    assert low < -0.03 < 0 < high  # the paired t interval over 3 seeds: 0 inside it
+    assert ner["bc_check"]["strongest"]["beyond_noise"] is True  # 0.04–0.06 vs 0.01
+    assert descramble["anchors"]["strongest"]["score"] == 0.45
+    assert condition["aggregate"]["learners"] == []  # no task is learnt: nothing ranked
+    text = to_markdown(report)
+    assert "BC has not learnt descramble: no learner comparison" in text
+    assert text.index("strongest floor (BC's gate)") < text.index("trivial policy")
+    # The paired rule on its own: three seeds all above the floor, beyond noise.
+    bc = {"raw": [0.50, 0.52, 0.55], "normalised": [0.5, 0.52, 0.55], "error_gaps": []}
+    floors = {"trivial": None, "strongest": {"name": "s", "score": 0.45}}
+    assert _bc_check(bc, floors, margin=0.05)["learnt"] is True
+    # A study that ranks anyway (a smoke run of the harness) keeps both tasks.
+    ranked = parse_study({"output_dir": str(tmp_path), "tasks": {"descramble": None, "ner": None},
+                          "learners": ["bc", "gail", "bc_gail"], "seeds": [0, 1, 2],
+                          "bootstrap_reps": 300, "improvement_reps": 200, "profile_reps": 100,
+                          "rank_unlearnt": True})  # fmt: skip
+    (kept,) = build_report(ranked, cells, anchors)["conditions"]
+    assert kept["aggregate"]["learners"]
