@@ -31,8 +31,8 @@ def main(argv: list[str] | None = None) -> None:
     report = json.loads((here / "report.json").read_text(encoding="utf-8"))
     (condition,) = report["conditions"]
     print("## BC check\n")
-    print("| task | BC raw | BC normalised (mean, min) | floor | learnt | gap FR − TF [95 % t] "
-          "| trivial (raw) | reference (raw) |")  # fmt: skip
+    print("| task | BC raw | strongest floor (raw) | BC − strongest [95 % t] | learnt | "
+          "gap FR − TF [95 % t] | trivial (raw) | reference (raw) |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|")
     for task in condition["tasks"]:
         check = task["bc_check"]
@@ -43,9 +43,14 @@ def main(argv: list[str] | None = None) -> None:
         gap_text = f"{gap['mean']:+.3f}"
         if gap.get("low") is not None:
             gap_text += f" [{gap['low']:+.3f}, {gap['high']:+.3f}]"
+        best = check.get("strongest")
+        versus = "—"
+        if best is not None:
+            versus = f"{best['difference']:+.4f}"
+            if best.get("low") is not None:
+                versus += f" [{best['low']:+.4f}, {best['high']:+.4f}]"
         print(f"| {task['name']} | {bc['raw_mean']:.4f} ± {bc['raw_std']:.4f} | "
-              f"{check['mean_normalised']:.3f}, {check['min_normalised']:.3f} | "
-              f"{check['floor_policy']} ({check['floor_normalised']:.3f}) | {check['learnt']} | "
+              f"{_anchor(task, 'strongest')} | {versus} | {check['learnt']} | "
               f"{gap_text} | {_anchor(task, 'trivial')} | "
               f"{_anchor(task, 'reference')} |")  # fmt: skip
     print("\n## Per task: raw mean ± std, normalised IQM [95 % CI], TF / FR error, steps\n")
@@ -58,7 +63,15 @@ def main(argv: list[str] | None = None) -> None:
                   f"{interval(lr['stats']['iqm'])} | {lr['tf_error']:.3f} / {lr['fr_error']:.3f} | "
                   f"{lr['total_steps']:g} / {lr['train_steps']:g} |")  # fmt: skip
         print()
-    print("## Aggregate over tasks (normalised)\n")
+    ranked = sorted({lr["name"] for lr in condition["aggregate"]["learners"]})
+    unlearnt = [t["name"] for t in condition["tasks"] if t["bc_check"] is not None
+                and t["bc_check"].get("strongest") and not t["bc_check"]["learnt"]]  # fmt: skip
+    shown = [t["name"] for t in condition["tasks"] if t["name"] not in unlearnt]
+    print(f"## Aggregate over the tasks BC has learnt ({', '.join(shown) or 'none'}; normalised)\n")
+    if unlearnt:
+        print(f"Left out, BC not above the strongest floor: {', '.join(unlearnt)}.\n")
+    if not ranked:
+        print("No task is learnt: nothing is ranked.\n")
     print("| learner | IQM | optimality gap | mean |")
     print("|---|---|---|---|")
     for lr in condition["aggregate"]["learners"]:
