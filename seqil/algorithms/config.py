@@ -25,6 +25,7 @@ from seqil.models.tokenizer import TOKENIZER_KINDS
 from seqil.tasks import list_tasks
 
 C = TypeVar("C", bound="ImitationConfig")
+DECODER_ALIGNMENTS = ("none", "source", "auto")
 
 
 @dataclass
@@ -52,6 +53,14 @@ class ImitationConfig(Seq2SeqTrainingArguments):
     allow_other_task: bool = field(
         default=False,
         metadata={"help": "start from a --model run trained on another task (refused unless set)"},
+    )
+    decoder_alignment: str = field(
+        default="auto",
+        metadata={
+            "help": "the default tiny T5's decoder input: 'source' adds the encoder state of "
+            "source token t to step t's input (tasks that tag each word: NER), 'none' the "
+            "plain T5, 'auto' source where the task's output aligns with its source"
+        },
     )
     tokenizer_kind: str = field(
         default="word", metadata={"help": "tokenizer trained when --model is unset: word or bpe"}
@@ -130,6 +139,11 @@ class ImitationConfig(Seq2SeqTrainingArguments):
             raise SeqilError(
                 "give --resume (continue the run in --output-dir) or --overwrite-output-dir "
                 "(replace it), not both"
+            )
+        if self.decoder_alignment not in DECODER_ALIGNMENTS:
+            raise SeqilError(
+                f"decoder_alignment must be one of {', '.join(DECODER_ALIGNMENTS)}, got "
+                f"{self.decoder_alignment!r}"
             )
         if self.tokenizer_kind not in TOKENIZER_KINDS:
             raise SeqilError(f"tokenizer_kind must be one of {TOKENIZER_KINDS}")

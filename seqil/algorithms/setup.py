@@ -89,6 +89,11 @@ def prepare(
     source = model_dir or config.model
     if model_dir is None and config.model is not None:
         _check_same_task(config)
+        if getattr(config, "decoder_alignment", "none") == "source":
+            raise SeqilError(
+                "decoder_alignment 'source' builds the default tiny T5; a --model keeps its "
+                "own decoder inputs (a run saved with the aligned T5 reloads aligned)"
+            )
     if source is not None:
         tokenizer_path = Path(source) / TOKENIZER_DIR
         tokenizer = load_tokenizer(
@@ -108,6 +113,7 @@ def prepare(
             len(tokenizer),
             pad_id=tokenizer.pad_token_id,
             eos_id=tokenizer.eos_token_id,
+            aligned=decoder_aligned(config, task),
             d_model=config.d_model,
             num_layers=config.num_layers,
             num_decoder_layers=config.num_layers,
@@ -124,6 +130,13 @@ def prepare(
         eval_raw=eval_raw,
         eval=task.encode(eval_raw, tokenizer),
     )
+
+
+def decoder_aligned(config: Any, task: Any) -> bool:
+    """Whether the default tiny T5 gets aligned decoder inputs (``seqil.models.aligned``):
+    ``source``, or ``auto`` on a task whose output aligns one-to-one with its source."""
+    mode = getattr(config, "decoder_alignment", "none")
+    return mode == "source" or (mode == "auto" and bool(getattr(task, "aligned_target", False)))
 
 
 def _check_same_task(config: Any) -> None:

@@ -72,8 +72,16 @@ def decoder_states(
         # vocabulary are not needed (py-spy: most of RED's pre-fit was that head). The
         # decoder stack's last hidden state is the model's last decoder hidden state.
         encoded = get_encoder()(input_ids=input_ids, attention_mask=attention_mask)
+        # An aligned-input model (seqil.models.aligned) adds the aligned encoder state to
+        # its decoder inputs in forward; the decoder stack alone needs them given.
+        aligned = getattr(model, "aligned_decoder_embeds", None)
+        inputs = (
+            {"inputs_embeds": aligned(encoded.last_hidden_state, attention_mask, decoder_input_ids)}
+            if callable(aligned)
+            else {"input_ids": decoder_input_ids}
+        )
         decoded = get_decoder()(
-            input_ids=decoder_input_ids,
+            **inputs,
             encoder_hidden_states=encoded.last_hidden_state,
             encoder_attention_mask=attention_mask,
         )

@@ -80,6 +80,7 @@ def load_model(name_or_path: str | os.PathLike, trust_remote_code: bool = False)
     """
     from transformers import AutoModelForSeq2SeqLM
 
+    import seqil.models.aligned  # noqa: F401  (registers the aligned T5 with the Auto classes)
     from seqil.models.lazy import is_lazy_folder, load_lazy_policy
 
     target = _check_local(name_or_path)

@@ -56,7 +56,7 @@ def _known_config_keys() -> frozenset[str]:
 
 
 def build_default_model(
-    vocab_size: int, pad_id: int = 0, eos_id: int = 1, **overrides: Any
+    vocab_size: int, pad_id: int = 0, eos_id: int = 1, *, aligned: bool = False, **overrides: Any
 ) -> T5ForConditionalGeneration:
     """A freshly initialised tiny ``T5ForConditionalGeneration`` for ``vocab_size`` tokens.
 
@@ -64,6 +64,9 @@ def build_default_model(
         vocab_size: the tokenizer's size (``len(tokenizer)``).
         pad_id / eos_id: the tokenizer's pad and EOS ids; pad is also the decoder start token,
             as in every T5.
+        aligned: the aligned-input T5 (``seqil.models.aligned``): the decoder's input at
+            step t also carries the encoder state of source token t — for tasks whose output
+            aligns one-to-one with the source (a tag per word).
         overrides: any ``T5Config`` field (``d_model=128``, ``num_layers=4`` …); an unknown
             field raises SeqilError instead of being silently stored on the config. Setting
             ``num_layers`` alone sets ``num_decoder_layers`` to the same depth.
@@ -105,12 +108,17 @@ def build_default_model(
         "decoder_start_token_id": pad_id,
         **overrides,
     }
+    config_class, model_class = T5Config, T5ForConditionalGeneration
+    if aligned:
+        from seqil.models.aligned import AlignedT5Config, AlignedT5ForConditionalGeneration
+
+        config_class, model_class = AlignedT5Config, AlignedT5ForConditionalGeneration
     try:
-        config = T5Config(**fields)
+        config = config_class(**fields)
     except Exception as error:  # noqa: BLE001 — huggingface_hub's strict-dataclass errors
         # (StrictDataclassFieldValidationError) derive from Exception only.
         raise SeqilError(f"invalid T5 configuration: {error}") from error
-    return T5ForConditionalGeneration(config)
+    return model_class(config)
 
 
 def count_parameters(model: Any) -> int:

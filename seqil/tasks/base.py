@@ -169,6 +169,9 @@ class Task(abc.ABC):
     """The RL reward spec (``seqil.algorithms.rl.rewards``) aligned with the task's headline
     metric: what the RL learners and the fine-tuning recipe use unless told otherwise."""
     Options: ClassVar[type[TaskOptions]] = TaskOptions
+    aligned_target: ClassVar[bool] = False
+    """Whether output token t belongs to source token t (a tag per word): the tasks where
+    the aligned-input policy (``decoder_alignment auto``) applies."""
     split_suffixes: ClassVar[tuple[str, ...]] = ()
     """File extensions of the split files in a data directory (``train.conll`` …)."""
 

@@ -262,6 +262,7 @@ class NERTask(Task):
     """Named-entity tagging; see the module docstring."""
 
     name = "ner"
+    aligned_target = True  # one tag per word
     # Per-sentence TP − ½(FP + FN): moves with corpus span F1 (sentence F1 pays all-O).
     default_reward = "span_margin"
     metric_names = ("span_f1", "token_accuracy", "exact_match")
