@@ -1,0 +1,167 @@
+"""BC's learning curve: the dev metric against gradient steps and against CPU-minutes, with
+the task's strongest and trivial floors as lines (issue 32 §2: a comparison of learners
+means something only where BC has learnt the task and sits at a dev plateau).
+
+One BC run per seed trains to the last point of ``--points``; at each point its greedy,
+masked dev decode (the runs' own ``evaluate_policy``: ``max_eval_examples`` of
+``eval_split``) is scored. Minutes are training time only (the evaluations are paused
+out), on this machine's threads. Any ``seqil train`` option passes through.
+
+    python benchmarks/learning_curve.py --task ner --data ../shared/data/wikiann_en \\
+        --points 250,500,1000,1500 --seeds 0 --out runs/curve-ner -- \\
+        --d-model 128 --learning-rate 0.002 --max-eval-examples 1000
+
+Writes OUT/curve.json (every point: seed, steps, minutes, the metrics) and OUT/curve.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+HEADLINE = {"ner": "span_f1", "descramble": "token_kendall_tau", "summarize": "rougeL"}
+
+
+def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", required=True)
+    parser.add_argument("--data", default=None)
+    parser.add_argument("--points", default="250,500,1000", help="steps, comma-separated")
+    parser.add_argument("--seeds", default="0", help="seeds, comma-separated")
+    parser.add_argument("--out", required=True, help="folder for curve.json and curve.png")
+    args, rest = parser.parse_known_args(argv)
+    rest = [r for r in rest if r != "--"]
+    return args, rest
+
+
+def run_seed(args: argparse.Namespace, extra: list[str], seed: int, points: list[int]):
+    from transformers import TrainerCallback
+
+    from seqil.algorithms.config import parse_config
+    from seqil.algorithms.imitation.bc import BCConfig
+    from seqil.algorithms.setup import prepare
+    from seqil.algorithms.trainer import evaluate_policy, make_trainer
+
+    argv = ["--task", args.task, "--seed", str(seed), "--max-steps", str(points[-1]),
+            "--output-dir", str(Path(args.out) / f"seed{seed}"), "--disable-tqdm", "true",
+            "--report-to", "none", "--logging-steps", str(10**9), *extra]  # fmt: skip
+    if args.data:
+        argv += ["--data", args.data]
+    config = parse_config(BCConfig, argv, algo="bc")
+    prepared = prepare(config)
+    rows: list[dict[str, Any]] = []
+
+    class Points(TrainerCallback):
+        def __init__(self) -> None:
+            self.started, self.paused = time.perf_counter(), 0.0
+
+        def on_step_end(self, a, state, control, model=None, **kwargs):  # type: ignore[override]
+            if state.global_step not in points:
+                return control
+            held = time.perf_counter()
+            was = model.training
+            model.eval()
+            metrics, _ = evaluate_policy(prepared)
+            if was:
+                model.train()
+            minutes = (held - self.started - self.paused) / 60
+            self.paused += time.perf_counter() - held
+            rows.append({"seed": seed, "steps": state.global_step, "minutes": minutes,
+                         **{k: float(v) for k, v in metrics.items()}})  # fmt: skip
+            metric = HEADLINE.get(args.task, "score")
+            print(f"seed {seed} step {state.global_step:>6}  {minutes:6.2f} min  "
+                  f"{metric} {metrics.get(metric, float('nan')):.4f}  tf_error "
+                  f"{metrics.get('tf_error', float('nan')):.3f}  fr_error "
+                  f"{metrics.get('fr_error', float('nan')):.3f}", flush=True)  # fmt: skip
+            return control
+
+    trainer = make_trainer(prepared, prepared.train.select_columns(["input_ids", "labels"]))
+    trainer.add_callback(Points())
+    trainer.train()
+    return prepared, rows
+
+
+def floors_of(prepared: Any, task: str) -> dict[str, Any]:
+    """The strongest and trivial floors on the same dev rows, fitted on the run's train."""
+    from seqil.mdp.batching import strip_reference
+    from seqil.study.baselines import TRIVIAL, score_outputs, strongest_floor
+
+    t, tok = prepared.task, prepared.tokenizer
+    metric = HEADLINE[task]
+    dev = t.load(prepared.config.source, split="validation")
+    best = strongest_floor(t, tok, prepared.train_raw, dev, prepared.eval_raw, prepared.eval,
+                           metric)  # fmt: skip
+    eos, pad = prepared.eos_id, prepared.pad_id
+    refs = [strip_reference(x, eos, pad) for x in prepared.eval["labels"]]
+    sources = [strip_reference(x, eos, pad) for x in prepared.eval["input_ids"]]
+    loaded = {"tokenizer": tok, "task": t, "saved": vars(prepared.config),
+              "source": prepared.config.source}  # fmt: skip
+    made = TRIVIAL[task](loaded, refs, sources)
+    trivial = None
+    if made is not None:
+        trivial = {"name": made[0],
+                   "metrics": score_outputs(t, tok, prepared.eval_raw, made[1], refs)}  # fmt: skip
+    return {"metric": metric, "strongest": best, "trivial": trivial}
+
+
+def plot(report: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    metric = report["floors"]["metric"]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
+    for ax, x in zip(axes, ("steps", "minutes"), strict=True):
+        for seed in sorted({r["seed"] for r in report["rows"]}):
+            mine = [r for r in report["rows"] if r["seed"] == seed]
+            ax.plot([r[x] for r in mine], [r[metric] for r in mine], marker="o",
+                    label=f"BC seed {seed}")  # fmt: skip
+        for key, style in (("strongest", "--"), ("trivial", ":")):
+            floor = report["floors"].get(key)
+            if floor:
+                ax.axhline(floor["metrics"][metric], linestyle=style, color="grey",
+                           label=f"{key} floor: {floor['name']}")  # fmt: skip
+        ax.set_xlabel("gradient steps" if x == "steps" else "training CPU-minutes")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel(f"dev {metric}")
+    axes[1].legend(fontsize=7, loc="lower right")
+    fig.suptitle(f"BC learning curve: {report['task']} ({report['data'] or 'embedded data'}), "
+                 f"dev split, first {report['examples']} examples", fontsize="medium")  # fmt: skip
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args, extra = parse(argv)
+    points = sorted({int(p) for p in args.points.split(",") if p.strip()})
+    if not points or points[0] < 1:
+        raise SystemExit("--points: positive step counts, comma-separated")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows, prepared = [], None
+    for seed in (int(s) for s in args.seeds.split(",")):
+        prepared, mine = run_seed(args, extra, seed, points)
+        rows += mine
+    assert prepared is not None
+    report = {"task": args.task, "data": args.data, "points": points, "options": extra,
+              "examples": len(prepared.eval_raw), "rows": rows,
+              "floors": floors_of(prepared, args.task)}  # fmt: skip
+    (out / "curve.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    plot(report, out / "curve.png")
+    floors = report["floors"]
+    for key in ("strongest", "trivial"):
+        if floors.get(key):
+            print(f"{key} floor ({floors[key]['name']}): "
+                  f"{floors[key]['metrics'][floors['metric']]:.4f}")  # fmt: skip
+    print(f"written: {out / 'curve.json'}, {out / 'curve.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
