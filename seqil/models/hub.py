@@ -39,7 +39,7 @@ def _hub_reachable(timeout: float = 3.0) -> bool:
     return True
 
 
-def _offline_kwargs(target: str, what: str) -> dict[str, bool]:
+def _offline_kwargs(target: str) -> dict[str, bool]:
     """``{"local_files_only": True}`` for a hub name when the hub is unreachable (the local
     cache may still hold it); {} for a folder, with the hub online, or with HF_HUB_OFFLINE."""
     offline = os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in ("1", "true", "yes", "on")
@@ -87,7 +87,7 @@ def load_model(name_or_path: str | os.PathLike, trust_remote_code: bool = False)
     if os.path.isdir(target) and is_lazy_folder(target):
         return load_lazy_policy(target, trust_remote_code=trust_remote_code)
     _check_weights(target)
-    offline = _offline_kwargs(target, "model")
+    offline = _offline_kwargs(target)
     try:
         return AutoModelForSeq2SeqLM.from_pretrained(
             target, trust_remote_code=trust_remote_code, **offline
@@ -107,7 +107,7 @@ def load_tokenizer(
     from transformers import AutoTokenizer
 
     target = _check_local(name_or_path)
-    offline = _offline_kwargs(target, "tokenizer")
+    offline = _offline_kwargs(target)
     try:
         return AutoTokenizer.from_pretrained(target, trust_remote_code=trust_remote_code, **offline)
     except (OSError, ValueError, KeyError) as error:
