@@ -23,8 +23,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-HEADLINE = {"ner": "span_f1", "descramble": "token_kendall_tau", "summarize": "rougeL"}
-
 
 def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -45,6 +43,7 @@ def run_seed(args: argparse.Namespace, extra: list[str], seed: int, points: list
     from seqil.algorithms.imitation.bc import BCConfig
     from seqil.algorithms.setup import prepare
     from seqil.algorithms.trainer import evaluate_policy, make_trainer
+    from seqil.study.baselines import HEADLINE
 
     argv = ["--task", args.task, "--seed", str(seed), "--max-steps", str(points[-1]),
             "--output-dir", str(Path(args.out) / f"seed{seed}"), "--disable-tqdm", "true",
@@ -85,27 +84,15 @@ def run_seed(args: argparse.Namespace, extra: list[str], seed: int, points: list
     return prepared, rows
 
 
-def floors_of(prepared: Any, task: str) -> dict[str, Any]:
+def floors_of(prepared: Any) -> dict[str, Any]:
     """The strongest and trivial floors on the same dev rows, fitted on the run's train."""
-    from seqil.mdp.batching import strip_reference
-    from seqil.study.baselines import TRIVIAL, score_outputs, strongest_floor
+    from seqil.study.baselines import split_floors
 
-    t, tok = prepared.task, prepared.tokenizer
-    metric = HEADLINE[task]
-    dev = t.load(prepared.config.source, split="validation")
-    best = strongest_floor(t, tok, prepared.train_raw, dev, prepared.eval_raw, prepared.eval,
-                           metric)  # fmt: skip
-    eos, pad = prepared.eos_id, prepared.pad_id
-    refs = [strip_reference(x, eos, pad) for x in prepared.eval["labels"]]
-    sources = [strip_reference(x, eos, pad) for x in prepared.eval["input_ids"]]
-    loaded = {"tokenizer": tok, "task": t, "saved": vars(prepared.config),
-              "source": prepared.config.source}  # fmt: skip
-    made = TRIVIAL[task](loaded, refs, sources)
-    trivial = None
-    if made is not None:
-        trivial = {"name": made[0],
-                   "metrics": score_outputs(t, tok, prepared.eval_raw, made[1], refs)}  # fmt: skip
-    return {"metric": metric, "strongest": best, "trivial": trivial}
+    config = prepared.config
+    loaded = {"task": prepared.task, "tokenizer": prepared.tokenizer, "raw": prepared.eval_raw,
+              "encoded": prepared.eval, "source": config.source,
+              "saved": {"max_train_examples": config.max_train_examples}}  # fmt: skip
+    return split_floors(loaded, split=config.eval_split)
 
 
 def plot(report: dict[str, Any], path: Path) -> None:
@@ -151,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     assert prepared is not None
     report = {"task": args.task, "data": args.data, "points": points, "options": extra,
               "examples": len(prepared.eval_raw), "rows": rows,
-              "floors": floors_of(prepared, args.task)}  # fmt: skip
+              "floors": floors_of(prepared)}  # fmt: skip
     (out / "curve.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     plot(report, out / "curve.png")
     floors = report["floors"]

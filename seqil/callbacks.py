@@ -297,8 +297,10 @@ class DAggerCallback(TrainerCallback):
                 raise SeqilError(f"{name} must be >= 1, got {value}")
         if examples_per_round is not None and examples_per_round < 1:
             raise SeqilError(f"examples_per_round must be >= 1, got {examples_per_round}")
-        if mixing not in ("state", "roll"):
-            raise SeqilError(f"mixing must be 'state' or 'roll', got {mixing!r}")
+        from seqil.mdp.rollin import MIXINGS
+
+        if mixing not in MIXINGS:
+            raise SeqilError(f"mixing must be one of {', '.join(MIXINGS)}, got {mixing!r}")
         self.task, self.tokenizer, self.dataset = task, tokenizer, dataset
         self.every_epochs, self.every_steps = every_epochs, every_steps
         self.beta = beta if beta is not None else (lambda i: 0.5**i)

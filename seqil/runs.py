@@ -96,7 +96,7 @@ RESUME_FREE_FIELDS = frozenset({
     "resume", "overwrite_output_dir", "command", "output_dir", "logging_dir", "run_name",
     "disable_tqdm", "report_to", "logging_steps", "logging_strategy", "logging_first_step",
     "dataloader_num_workers", "push_to_hub", "hub_model_id", "hub_token", "hub_private_repo",
-    "hub_strategy", "hub_always_push", "threads",
+    "hub_strategy", "hub_always_push",
 })  # fmt: skip
 
 
@@ -136,7 +136,7 @@ def changed_options(saved: dict[str, Any], config: Any) -> list[str]:
     for key in sorted(set(saved) & set(now)):
         if key in RESUME_FREE_FIELDS or saved[key] == now[key]:
             continue
-        changed.append(f"{key}: {saved.get(key)!r} → {now.get(key)!r}")
+        changed.append(f"{key}: {saved[key]!r} → {now[key]!r}")
     return changed
 
 

@@ -64,8 +64,9 @@ def main(argv: list[str] | None = None) -> None:
                   f"{lr['total_steps']:g} / {lr['train_steps']:g} |")  # fmt: skip
         print()
     ranked = sorted({lr["name"] for lr in condition["aggregate"]["learners"]})
-    unlearnt = [t["name"] for t in condition["tasks"] if t["bc_check"] is not None
-                and t["bc_check"].get("strongest") and not t["bc_check"]["learnt"]]  # fmt: skip
+    from seqil.study.report import below_floor
+
+    unlearnt = [t["name"] for t in condition["tasks"] if below_floor(t["bc_check"])]
     shown = [t["name"] for t in condition["tasks"] if t["name"] not in unlearnt]
     print(f"## Aggregate over the tasks BC has learnt ({', '.join(shown) or 'none'}; normalised)\n")
     if unlearnt:

@@ -23,6 +23,11 @@ def _check_local(name_or_path: str | os.PathLike) -> str:
     return text
 
 
+def _offline_env() -> bool:
+    """Whether HF_HUB_OFFLINE asks for the local cache only."""
+    return os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in ("1", "true", "yes", "on")
+
+
 def _hub_reachable(timeout: float = 3.0) -> bool:
     """Whether the hub's host (``HF_ENDPOINT``, default huggingface.co) answers a TCP
     connection within ``timeout`` seconds: without one, huggingface_hub retries each file
@@ -42,8 +47,7 @@ def _hub_reachable(timeout: float = 3.0) -> bool:
 def _offline_kwargs(target: str) -> dict[str, bool]:
     """``{"local_files_only": True}`` for a hub name when the hub is unreachable (the local
     cache may still hold it); {} for a folder, with the hub online, or with HF_HUB_OFFLINE."""
-    offline = os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in ("1", "true", "yes", "on")
-    if os.path.exists(target) or offline or _hub_reachable():
+    if os.path.exists(target) or _offline_env() or _hub_reachable():
         return {}
     return {"local_files_only": True}
 
@@ -58,8 +62,7 @@ def _unreachable(target: str, what: str, error: Exception) -> SeqilError:
 
 def _hub_hint(target: str) -> str:
     """For a hub name that failed to load with the hub online: how to skip its retries."""
-    offline = os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in ("1", "true", "yes", "on")
-    if os.path.exists(target) or offline:
+    if os.path.exists(target) or _offline_env():
         return ""
     return (
         " (without a network, set HF_HUB_OFFLINE=1: the hub's retries then stop at once and "

@@ -218,7 +218,7 @@ def measure_anchors(
                 "name": name,
                 "metrics": score_outputs(task, tokenizer, raw, outputs, references),
             }
-    strongest = measure_floors(run_dir, split=split, max_examples=max_examples)["strongest"]
+    strongest = split_floors(loaded, split=split)["strongest"]  # the split loaded above
     return {"examples": len(raw), "random": random_mean, "random_seeds": per_seed,
             "oracle": oracle, **policies, "strongest": strongest}  # fmt: skip
 
@@ -492,17 +492,21 @@ def strongest_floor(
 def measure_floors(
     run_dir: str | Path, *, split: str = "test", max_examples: int | None = None
 ) -> dict[str, Any]:
-    """A run's floors on ``split``: the strongest (``strongest_floor``, fitted on the run's
-    own training split, ``max_train_examples`` included; dev only for lead-k's k) and the
-    weak trivial one (``TRIVIAL``), each ``{"name", "metrics"}`` or None, and ``metric``."""
+    """A run's floors on ``split`` (``load_test_split``'s rows), by :func:`split_floors`."""
+    return split_floors(load_test_split(run_dir, split, max_examples), split=split)
+
+
+def split_floors(loaded: dict[str, Any], *, split: str = "test") -> dict[str, Any]:
+    """The floors on a loaded split (``load_test_split``'s dict: task, tokenizer, raw,
+    encoded, saved, source): the strongest (``strongest_floor``, fitted on the run's own
+    training split, ``max_train_examples`` included; dev only for lead-k's k) and the weak
+    trivial one (``TRIVIAL``), each ``{"name", "metrics"}`` or None, and ``metric``."""
     from seqil.mdp.batching import strip_reference
 
-    loaded = load_test_split(run_dir, split, max_examples)
     task, tokenizer, raw, encoded = (loaded[k] for k in ("task", "tokenizer", "raw", "encoded"))
-    saved = loaded["saved"]
     train = task.load(loaded["source"], split="train")
-    if saved.get("max_train_examples"):
-        train = task.head(train, int(saved["max_train_examples"]))
+    if loaded["saved"].get("max_train_examples"):
+        train = task.head(train, int(loaded["saved"]["max_train_examples"]))
     dev = task.load(loaded["source"], split="validation") if task.name == "summarize" else None
     metric = HEADLINE.get(task.name, task.metric_names[0])
     strongest = strongest_floor(task, tokenizer, train, dev, raw, encoded, metric)

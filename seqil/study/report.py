@@ -295,12 +295,10 @@ def _condition(
     # finished on all of them (rliable wants [runs, tasks] per learner).
     # A task where BC is not above its strongest floor ranks nothing (it is listed, with
     # the verdict, but left out of the aggregates).
-    def ranked(t: dict[str, Any]) -> bool:
-        check = t["bc_check"]
-        unlearnt = check is not None and check.get("strongest") is not None and not check["learnt"]
-        return t["anchors"] is not None and (config.rank_unlearnt or not unlearnt)
-
-    task_names = [t["name"] for t in tasks_out if ranked(t)]
+    task_names = [
+        t["name"] for t in tasks_out
+        if t["anchors"] is not None and (config.rank_unlearnt or not below_floor(t["bc_check"]))
+    ]  # fmt: skip
     matrices: dict[str, np.ndarray] = {}
     seeds_used: dict[str, list[int]] = {}
     excluded: dict[str, str] = {}
@@ -419,6 +417,12 @@ def _bc_check(bc: dict[str, Any], anchors: dict[str, Any], margin: float) -> dic
         "margin": margin,
         "gap": _gap_interval(bc),
     }
+
+
+def below_floor(check: dict[str, Any] | None) -> bool:
+    """BC measured against its task's strongest floor and not learnt: the task ranks
+    nothing (unless the study sets ``rank_unlearnt``)."""
+    return check is not None and check.get("strongest") is not None and not check["learnt"]
 
 
 def _gap_interval(bc: dict[str, Any]) -> dict[str, Any] | None:
@@ -617,8 +621,7 @@ def _condition_markdown(
 
     for task in tasks:
         check = task["bc_check"]
-        unlearnt = check is not None and check.get("strongest") is not None and not check["learnt"]
-        if unlearnt and not study.get("rank_unlearnt"):
+        if below_floor(check) and not study.get("rank_unlearnt"):
             lines += [f"### {task['name']} ({task['metric']})", "",
                       f"BC has not learnt {task['name']}: no learner comparison (BC is not "
                       f"above {check['strongest']['name']} beyond noise). The cells' raw scores "

@@ -610,8 +610,9 @@ def expert_variances(
 def _announce_ensemble(prepared: Prepared, config: DRILConfig) -> None:
     """The ensemble's cost, said before it trains: its members' epochs are their own, so
     ``--max-steps`` (the policy's budget) does not bound them."""
-    batch = config.per_device_train_batch_size * max(1, config.gradient_accumulation_steps)
-    per_member = math.ceil(config.ensemble_epochs * math.ceil(len(prepared.train) / batch))
+    from seqil.algorithms.imitation.dagger import updates_per_epoch
+
+    per_member = math.ceil(config.ensemble_epochs * updates_per_epoch(config, len(prepared.train)))
     bound = f"; --max-steps {config.max_steps} bounds the policy's steps only" if (
         config.max_steps and config.max_steps > 0
     ) else ""  # fmt: skip
