@@ -20,6 +20,7 @@ from transformers import HfArgumentParser, Seq2SeqTrainingArguments
 from transformers.trainer_utils import SaveStrategy
 from transformers.training_args import OptimizerNames, ParallelMode
 
+from seqil.algorithms.losses import ACTION_SOFTMAXES
 from seqil.errors import SeqilError
 from seqil.models.tokenizer import TOKENIZER_KINDS
 from seqil.tasks import list_tasks
@@ -60,6 +61,15 @@ class ImitationConfig(Seq2SeqTrainingArguments):
             "help": "the default tiny T5's decoder input: 'source' adds the encoder state of "
             "source token t to step t's input (tasks that tag each word: NER), 'none' the "
             "plain T5, 'auto' source where the task's output aligns with its source"
+        },
+    )
+    action_softmax: str = field(
+        default="auto",
+        metadata={
+            "help": "the hard-label loss's softmax: 'full' over the vocabulary, 'allowed' "
+            "over each state's allowed actions (the deployed masked policy's likelihood, "
+            "scored by a tag- or bag-only output layer), 'auto' allowed where the task has a "
+            "fixed action set per source (NER's tags, a descrambling bag)"
         },
     )
     tokenizer_kind: str = field(
@@ -144,6 +154,11 @@ class ImitationConfig(Seq2SeqTrainingArguments):
             raise SeqilError(
                 f"decoder_alignment must be one of {', '.join(DECODER_ALIGNMENTS)}, got "
                 f"{self.decoder_alignment!r}"
+            )
+        if self.action_softmax not in ACTION_SOFTMAXES:
+            raise SeqilError(
+                f"action_softmax must be one of {', '.join(ACTION_SOFTMAXES)}, got "
+                f"{self.action_softmax!r}"
             )
         if self.tokenizer_kind not in TOKENIZER_KINDS:
             raise SeqilError(f"tokenizer_kind must be one of {TOKENIZER_KINDS}")

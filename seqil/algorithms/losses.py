@@ -26,6 +26,9 @@ SOFT_TEMPERATURE = 0.2
 #: training costs are float32, and ties computed in float64 can round one ulp apart, while a
 #: real ROUGE-L gap is ≥ 2 / (n + m)(n + m + 1) ≈ 5e-5 for 100-token outputs and references.
 COST_GAP_RTOL = 1e-5
+#: The hard-label loss's softmax (``action_softmax``): over the vocabulary, over each state's
+#: allowed actions (``allowed_nll``), or allowed where the task has a fixed candidate set.
+ACTION_SOFTMAXES = ("full", "allowed", "auto")
 
 
 def _gap_scaled_logits(
@@ -267,3 +270,49 @@ class _SoftTargetNLL(torch.autograd.Function):
         grad.scatter_add_(2, index, -(p_ref - p_other[..., None]) * ref_ok * scale)
         grad[..., ctx.eos_id] -= (p_eos - p_other) * eos_ok * scale[..., 0]
         return (grad.to(logits.dtype),) + (None,) * 12
+
+
+def allowed_nll(
+    logits: torch.Tensor,
+    labels: torch.Tensor,
+    allowed: StateActions,
+    ignore_index: int = -100,
+) -> torch.Tensor:
+    """Σ_t −log π(a*_t | s_t) with π the softmax over the actions the task allows at s_t.
+
+    The likelihood of the policy that is deployed: every decode is a masked argmax (or a
+    masked sample), so mass on a disallowed token is never used, and normalising over the
+    whole vocabulary (``cross_entropy``) spends the gradient pushing down tokens that can
+    never be chosen. The label is always counted as allowed (a scheduled-sampling prefix can
+    use up a descrambling bag's copy of it), so the loss stays finite.
+
+    Args:
+        logits: [B, T, W] scores of ``allowed.ids`` (candidate form; a ``CandidateHead``'s
+            output) or [B, T, V] scores of the vocabulary (dense form).
+        labels: [B, T] target ids, ``ignore_index`` where there is none.
+        allowed: the allowed actions of every state (``rollin_state_actions``).
+
+    Returns: the summed loss (a scalar); the caller divides by its token count.
+    """
+    valid = labels != ignore_index
+    target = labels.clamp(min=0)
+    if allowed.ids is not None:
+        assert allowed.ok is not None
+        hit = allowed.ids[:, None, :] == target[:, :, None]  # [B, T, W]
+        missing = valid & ~hit.any(-1)
+        if bool(missing.any()):
+            from seqil.errors import SeqilError
+
+            raise SeqilError(
+                "a label is not among its row's candidate actions (the task's "
+                "action_candidates); train with --action-softmax full"
+            )
+        ok = allowed.ok.to(logits.device) | hit
+        gold = logits.masked_fill(~hit, float("-inf")).amax(-1)
+    else:
+        vocab = logits.shape[-1]
+        ok = allowed.dense(vocab).to(logits.device).clone()
+        ok.scatter_(-1, target[..., None], True)
+        gold = logits.gather(-1, target[..., None]).squeeze(-1)
+    norm = torch.logsumexp(logits.float().masked_fill(~ok, float("-inf")), dim=-1)
+    return (norm - gold.float()).masked_fill(~valid, 0.0).sum()

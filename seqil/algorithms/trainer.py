@@ -21,12 +21,18 @@ from transformers import Seq2SeqTrainer
 
 from seqil.algorithms.data import Collator
 from seqil.algorithms.hooks import InputHook, LogProvider, LossHook, SeqilTrainerMixin
-from seqil.algorithms.losses import SOFT_TEMPERATURE, cost_sensitive_loss
+from seqil.algorithms.losses import (
+    ACTION_SOFTMAXES,
+    SOFT_TEMPERATURE,
+    allowed_nll,
+    cost_sensitive_loss,
+)
 from seqil.algorithms.setup import Prepared
 from seqil.errors import SeqilError
-from seqil.mdp.actions import rollin_state_actions
+from seqil.mdp.actions import StateActions, rollin_state_actions
 from seqil.mdp.batching import IGNORE_INDEX, strip_reference
 from seqil.mdp.token_errors import token_errors
+from seqil.models.heads import candidate_head, supports_candidate_head
 from seqil.runs import push_run, save_run
 from seqil.tasks.family import MultiTask
 
@@ -46,6 +52,9 @@ class ImitationTrainer(SeqilTrainerMixin, Seq2SeqTrainer):
             decoder inputs with an input hook; the RL learners' objective is a loss hook).
         in_order: read the training rows in dataset order (a task family's schedule has
             already drawn and ordered them, ``family_schedule``) instead of shuffling.
+        action_softmax: the hard-label loss's softmax (``ACTION_SOFTMAXES``): ``full`` over
+            the vocabulary, ``allowed`` over each state's allowed actions (``allowed_nll``),
+            ``auto`` allowed where the task has a fixed candidate set per source.
     """
 
     def __init__(
@@ -58,10 +67,19 @@ class ImitationTrainer(SeqilTrainerMixin, Seq2SeqTrainer):
         loss_hook: LossHook | None = None,
         log_providers: Sequence[LogProvider] = (),
         in_order: bool = False,
+        action_softmax: str = "full",
         **kwargs: Any,
     ) -> None:
         super().__init__(*args, **kwargs)
         self.in_order = in_order
+        if action_softmax not in ACTION_SOFTMAXES:
+            raise SeqilError(
+                f"action_softmax must be one of {', '.join(ACTION_SOFTMAXES)}, got "
+                f"{action_softmax!r}"
+            )
+        if action_softmax != "full" and actions is None:
+            raise SeqilError(f"action_softmax {action_softmax!r} needs the task's actions=")
+        self.action_softmax = action_softmax
         if soft_temperature <= 0:
             raise SeqilError(f"soft_temperature must be > 0, got {soft_temperature}")
         self.soft_temperature = soft_temperature
@@ -116,6 +134,20 @@ class ImitationTrainer(SeqilTrainerMixin, Seq2SeqTrainer):
         )
         return (loss, outputs) if return_outputs else loss
 
+    def _allowed_actions(
+        self, model: torch.nn.Module, inputs: dict[str, Any], steps: int
+    ) -> StateActions | None:
+        """The allowed actions of the batch's states when the loss normalises over them
+        (``action_softmax``), else None (the softmax over the vocabulary)."""
+        if self.action_softmax == "full":
+            return None
+        source, prefix = inputs["input_ids"], inputs["decoder_input_ids"]
+        if self.action_softmax == "auto":
+            if self.actions.candidates(source) is None:
+                return None
+        vocab = model.config.vocab_size
+        return rollin_state_actions(self.actions, source, prefix, steps, vocab)
+
     def _token_sum_loss(
         self, model: torch.nn.Module, inputs: dict[str, Any], return_outputs: bool, count: Any
     ):
@@ -129,18 +161,30 @@ class ImitationTrainer(SeqilTrainerMixin, Seq2SeqTrainer):
         one process on the global batch (tested), and gradient accumulation is exact.
         """
         labels = inputs.pop("labels")
+        unwrapped = self.accelerator.unwrap_model(model)
         if inputs.get("decoder_input_ids") is None:
-            inputs["decoder_input_ids"] = self.accelerator.unwrap_model(
-                model
-            ).prepare_decoder_input_ids_from_labels(labels=labels)
-        outputs = model(**inputs)
-        logits = outputs.logits
-        loss = torch.nn.functional.cross_entropy(
-            logits.float().reshape(-1, logits.shape[-1]),
-            labels.reshape(-1).to(logits.device),
-            ignore_index=IGNORE_INDEX,
-            reduction="sum",
-        )
+            inputs["decoder_input_ids"] = unwrapped.prepare_decoder_input_ids_from_labels(
+                labels=labels
+            )
+        allowed = self._allowed_actions(unwrapped, inputs, labels.shape[1])
+        if allowed is None:
+            outputs = model(**inputs)
+            logits = outputs.logits
+            loss = torch.nn.functional.cross_entropy(
+                logits.float().reshape(-1, logits.shape[-1]),
+                labels.reshape(-1).to(logits.device),
+                ignore_index=IGNORE_INDEX,
+                reduction="sum",
+            )
+        elif allowed.ids is not None and supports_candidate_head(unwrapped):
+            with candidate_head(unwrapped, allowed.ids.to(labels.device)):
+                outputs = model(**inputs)
+            loss = allowed_nll(outputs.logits, labels.to(outputs.logits.device), allowed)
+        else:
+            outputs = model(**inputs)
+            if allowed.ids is not None:  # a head that cannot be swapped (BART's)
+                allowed = StateActions(mask=allowed.dense(outputs.logits.shape[-1]))
+            loss = allowed_nll(outputs.logits, labels.to(outputs.logits.device), allowed)
         loss = loss / torch.as_tensor(count, device=loss.device, dtype=loss.dtype)
         if self.args.average_tokens_across_devices:
             loss = loss * self.accelerator.num_processes  # undone by DDP's gradient mean
@@ -159,6 +203,7 @@ def make_trainer(
     task's allowed actions (for soft targets; ``actions=`` in ``kwargs`` overrides them).
     For a task family the rows are first drawn and ordered by ``family_schedule``."""
     kwargs.setdefault("actions", prepared.action_mask())
+    kwargs.setdefault("action_softmax", getattr(prepared.config, "action_softmax", "full"))
     args = args or prepared.config
     if isinstance(prepared.task, MultiTask):
         train_dataset, args = family_schedule(prepared, train_dataset, args)

@@ -26,6 +26,7 @@ import torch
 from seqil.errors import SeqilError
 from seqil.mdp.actions import ActionMaskFn, CandidateActions
 from seqil.mdp.batched import TokenMDP
+from seqil.models.heads import CandidateHead, supports_candidate_head
 
 MIXINGS = ("state", "roll")
 
@@ -117,33 +118,6 @@ class Rollin:
         """Each row's output token ids without the final EOS (one copy to the host)."""
         content = self.content_lengths().tolist()
         return [row[:n] for row, n in zip(self.tokens.tolist(), content, strict=True)]
-
-
-class _CandidateHead(torch.nn.Module):
-    """An output layer that scores only each row's candidate actions.
-
-    With a constrained action set (NER's tags, descrambling's bag) the full projection onto
-    the vocabulary dominates a tiny model's decoder step; scoring the K allowed tokens
-    instead gives the same argmax / sampling distribution over them at K/V of the cost.
-    """
-
-    def __init__(self, head: torch.nn.Linear, candidates: torch.Tensor) -> None:
-        super().__init__()
-        self.head = head
-        self.candidates = candidates  # [B, K]
-
-    def forward(self, hidden: torch.Tensor) -> torch.Tensor:  # [B, 1, d] -> [B, 1, K]
-        weight = self.head.weight[self.candidates]  # [B, K, d]
-        logits = torch.einsum("bsd,bkd->bsk", hidden, weight)
-        if self.head.bias is not None:
-            logits = logits + self.head.bias[self.candidates][:, None, :]
-        return logits
-
-
-def _supports_candidate_head(model: torch.nn.Module) -> bool:
-    # The head must be the model's last operation: BART adds final_logits_bias after it.
-    head = getattr(model, "lm_head", None)
-    return isinstance(head, torch.nn.Linear) and not hasattr(model, "final_logits_bias")
 
 
 def _cache_kwarg(model: torch.nn.Module) -> str:
@@ -334,7 +308,7 @@ def roll_in(
     fixed = None
     if (
         isinstance(action_mask, CandidateActions)
-        and _supports_candidate_head(model)
+        and supports_candidate_head(model)
         and (fixed := action_mask.candidates(input_ids)) is not None
     ):
         fixed = fixed.to(device)
@@ -342,7 +316,7 @@ def roll_in(
             fixed = None
     head = model.lm_head if fixed is not None else None
     if head is not None:
-        model.lm_head = _CandidateHead(head, fixed)
+        model.lm_head = CandidateHead(head, fixed)
     try:
         for t in range(max_length):
             prefix = state.prefix

@@ -80,3 +80,41 @@ def test_states_without_finite_costs_are_ignored() -> None:
     loss = cost_sensitive_loss(logits, ref_tokens, ref_costs, other, eos, EOS, 1.0, ones, allowed)
     # Only state 1 counts: p = softmax(-[0, 1]) over {3, EOS}; uniform π gives log 1/5.
     assert torch.allclose(loss, torch.tensor(math.log(5.0)))
+
+
+def test_allowed_nll_by_hand_in_both_forms() -> None:
+    from seqil.algorithms.losses import allowed_nll
+    from seqil.mdp.actions import StateActions
+
+    # V = 5, candidates {1, 2, 4}. State 0 allows {2, 4}, label 2; state 1 allows {1}, label
+    # 4 (not allowed: it is counted anyway); state 2 is padding.
+    logits = torch.tensor([[[0.0, 1.0, 2.0, 3.0, 0.5], [0.0, 1.0, 2.0, 3.0, -1.0],
+                            [9.0, 9.0, 9.0, 9.0, 9.0]]])  # fmt: skip
+    labels = torch.tensor([[2, 4, -100]])
+    ids = torch.tensor([[1, 2, 4]])
+    ok = torch.tensor([[[False, True, True], [True, False, False], [True, True, True]]])
+    expected = (math.log(math.exp(2.0) + math.exp(0.5)) - 2.0) + (
+        math.log(math.exp(1.0) + math.exp(-1.0)) + 1.0
+    )
+    candidate = allowed_nll(logits.gather(2, ids[:, None, :].expand(-1, 3, -1)), labels,
+                            StateActions(ids=ids, ok=ok))  # fmt: skip
+    dense = allowed_nll(logits, labels, StateActions(mask=StateActions(ids=ids, ok=ok).dense(5)))
+    assert math.isclose(float(candidate), expected, rel_tol=1e-6)
+    assert math.isclose(float(dense), expected, rel_tol=1e-6)
+    # Every action allowed: the plain token-summed cross-entropy.
+    every = StateActions(mask=torch.ones(1, 3, 5, dtype=torch.bool))
+    plain = torch.nn.functional.cross_entropy(logits[0], labels[0], reduction="sum")
+    assert math.isclose(float(allowed_nll(logits, labels, every)), float(plain), rel_tol=1e-6)
+
+
+def test_allowed_nll_refuses_a_label_outside_the_candidates() -> None:
+    import pytest
+
+    from seqil.algorithms.losses import allowed_nll
+    from seqil.errors import SeqilError
+    from seqil.mdp.actions import StateActions
+
+    ids = torch.tensor([[1, 2]])
+    ok = torch.ones(1, 1, 2, dtype=torch.bool)
+    with pytest.raises(SeqilError, match="not among its row's candidate actions"):
+        allowed_nll(torch.zeros(1, 1, 2), torch.tensor([[3]]), StateActions(ids=ids, ok=ok))
