@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from seqil.runs import has_run_state
+from seqil.study.report import floor_gate, t_interval
 
 ALGOS = ("bc", "dagger", "scheduled_sampling", "aggrevate")
 # The per-example score bootstrapped for each task, and the corpus metrics shown.
@@ -176,17 +177,6 @@ def iqm(values: Sequence[float]) -> float:
     return float(trim_mean(np.asarray(values, dtype=float), 0.25))
 
 
-def t_interval(values: Sequence[float]) -> tuple[float, float]:
-    """Two-sided 95 % t interval of the mean over seeds."""
-    from scipy import stats
-
-    values = np.asarray(values, dtype=float)
-    if len(values) < 2:
-        return float(values[0]), float(values[0])
-    half = stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / np.sqrt(len(values))
-    return float(values.mean() - half), float(values.mean() + half)
-
-
 def _run_task(run: Path):
     """(task, tokenizer, encoded test split, raw test split, data source) of a finished run."""
     from transformers import AutoTokenizer
@@ -208,52 +198,15 @@ def _run_task(run: Path):
     return task, tokenizer, task.encode(raw, tokenizer), raw, source
 
 
-def trivial_baselines(task_name: str, run: Path, seed: int = 0) -> dict[str, float]:
-    """The primary test metric of policies that learn nothing, on the runs' own test split:
-    NER: every token ``O`` (the majority tag); descrambling: a uniformly random order of the
-    bag and the source order copied; summarisation: a random extract of k source words in
-    order, and beside it the first k words (lead-k), k = the mean reference length of the
-    training split, so the test split chooses nothing."""
-    task, tokenizer, encoded, raw, source = _run_task(run)
-    if task_name == "ner":
-        records = [
-            {"prediction": " ".join("O" for _ in r.split()), "references": [r]}
-            for r in (refs[0] for refs in raw["references"])
-        ]
-        return {"all-O (majority tag)": corpus_value("ner", per_example_scores("ner", records))}
-    if task_name == "descramble":
-        from seqil.mdp.batching import strip_reference
+def run_floors(run: Path) -> dict:
+    """The task's floors on a finished run's test rows (``seqil.study.baselines``, the one
+    definition every study uses): the strongest non-learnt policy fitted on the run's
+    training split (a lookup tagger, a position sort, lead-k with k chosen on dev) and the
+    weak trivial one (all-O, the copied source, a random extract)."""
+    from seqil.study.baselines import measure_floors
 
-        eos, pad = tokenizer.eos_token_id, tokenizer.pad_token_id
-        refs = [strip_reference(x, eos, pad) for x in encoded["labels"]]
-        sources = [strip_reference(x, eos, pad) for x in encoded["input_ids"]]
-        rng = np.random.default_rng(seed)
-        shuffled = [list(rng.permutation(r)) for r in refs]
-        random_tau = task.token_scores(shuffled, refs)["token_kendall_tau"]
-        copy_tau = task.token_scores(sources, refs)["token_kendall_tau"]
-        return {"random order of the bag": float(np.mean(random_tau)),
-                "source order copied": float(np.mean(copy_tau))}  # fmt: skip
-    if task_name == "summarize":
-        from seqil.metrics import get_metric
-
-        train_refs = task.load(source, split="train")["references"]
-        k = round(float(np.mean([len(r[0].split()) for r in train_refs])))
-        from seqil.study.baselines import random_extract
-
-        metric = get_metric(PRIMARY["summarize"])
-        words = [src.split() for src in raw["source"]]
-        extracts = random_extract(words, k, seed=seed)
-        pairs = zip(words, extracts, raw["references"], strict=True)
-        lead = [metric.score(" ".join(w[:k]), list(r)) for w, _, r in pairs]
-        drawn = [
-            metric.score(" ".join(e), list(r))
-            for e, r in zip(extracts, raw["references"], strict=True)
-        ]
-        # The random extract is the floor (DEVELOPERS.md → Studies); lead-k the reference.
-        return {f"random extract ({k} source words in order)": float(np.mean(drawn)),
-                f"lead-{k} (first {k} source words; a reference, not the floor)":
-                    float(np.mean(lead))}  # fmt: skip
-    return {}
+    saved = json.loads((run / "config.seqil.json").read_text(encoding="utf-8"))
+    return measure_floors(run, split="test", max_examples=saved.get("max_eval_examples"))
 
 
 def degeneration_stats(run: Path) -> dict[str, float | None]:
@@ -292,15 +245,28 @@ def report(args: argparse.Namespace, seeds: list[int], algos: list[str]) -> str:
         f"{args.bootstrap} bootstrap resamples.",
         "",
     ]
+    learnt = True
     if "bc" in algos:
         # First: has BC learnt the task, and is its exposure gap real?
         bc_scores = [corpus_value(task, scores["bc", s]) for s in seeds]
         out += ["Has behaviour cloning learnt the task? (test, " + primary + ")", "",
                 "| policy | " + primary + " |", "|---|---|",
                 f"| BC (mean ± std over seeds) | {mean_std(bc_scores)} |"]  # fmt: skip
-        baseline_run = Path(args.out) / f"bc-seed{seeds[0]}"
-        for name, value in trivial_baselines(task, baseline_run).items():
-            out.append(f"| {name} | {value:.4g} |")
+        floors = run_floors(Path(args.out) / f"bc-seed{seeds[0]}")
+        for which in ("strongest", "trivial"):
+            if floors[which] is not None:
+                name, value = floors[which]["name"], floors[which]["metrics"][primary]
+                out.append(f"| {which} floor: {name} | {value:.4g} |")
+        if floors["strongest"] is not None:
+            gate = floor_gate(bc_scores, floors["strongest"]["metrics"][primary])
+            interval = (f"[{gate['low']:+.4f}, {gate['high']:+.4f}]" if gate["low"] is not None
+                        else "(one seed: no interval)")  # fmt: skip
+            out += ["", f"BC − the strongest floor, paired over seeds: "
+                    f"{gate['difference']:+.4f} {interval}."]  # fmt: skip
+            learnt = gate["beyond_noise"]
+            if not learnt:
+                out += ["", f"**BC has not learnt {task}: no learner comparison.** The rows "
+                        "below are measurements, not a ranking (no Δ is shown)."]  # fmt: skip
         gaps = [metrics["bc", s]["error_gap"] for s in seeds]
         if len(gaps) < 2:
             out += ["", f"BC's exposure gap (FR − TF error): {gaps[0]:.4g} (one seed: no "
@@ -336,7 +302,7 @@ def report(args: argparse.Namespace, seeds: list[int], algos: list[str]) -> str:
         cells += [mean_std([metrics[a, s][k] for s in seeds]) for k in ERRORS]
         cells.append(f"{statistics.mean(metrics[a, s]['train_steps'] for s in seeds):.0f}")
         reference = args.against.get(a, "bc")
-        if a == reference or reference not in algos or a == "bc":
+        if a == reference or reference not in algos or a == "bc" or not learnt:
             cells.append("—")
         else:
             point, low, high = paired_bootstrap(
@@ -348,7 +314,7 @@ def report(args: argparse.Namespace, seeds: list[int], algos: list[str]) -> str:
             )
             against = "" if reference == "bc" else f" (vs {reference})"
             cells.append(f"{point:+.4f} [{low:+.4f}, {high:+.4f}]{against}")
-        if a == reference or reference not in algos or a == "bc" or len(seeds) < 2:
+        if a == reference or reference not in algos or a == "bc" or len(seeds) < 2 or not learnt:
             cells.append("—")
         else:
             # The bootstrap above resamples test examples at fixed seeds; this interval is

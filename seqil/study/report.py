@@ -397,16 +397,9 @@ def _bc_check(bc: dict[str, Any], anchors: dict[str, Any], margin: float) -> dic
     learnt = bool(min(norm) > floor and float(np.mean(norm)) >= margin)
     strongest = None
     if anchors.get("strongest") is not None:
-        # Paired over seeds: the floor is one deterministic score, BC one per seed.
         best = anchors["strongest"]
-        diffs = [float(v) - best["score"] for v in bc["raw"]]
-        interval = t_interval(diffs)
-        beyond = bool(interval[0] > 0) if interval is not None else bool(min(diffs) > 0)
-        strongest = {"name": best["name"], "score": best["score"],
-                     "difference": float(np.mean(diffs)),
-                     "low": interval[0] if interval else None,
-                     "high": interval[1] if interval else None, "beyond_noise": beyond}  # fmt: skip
-        learnt = learnt and beyond
+        strongest = {"name": best["name"], **floor_gate(bc["raw"], best["score"])}
+        learnt = learnt and strongest["beyond_noise"]
     return {
         "learnt": learnt,
         "strongest": strongest,
@@ -417,6 +410,19 @@ def _bc_check(bc: dict[str, Any], anchors: dict[str, Any], margin: float) -> dic
         "margin": margin,
         "gap": _gap_interval(bc),
     }
+
+
+def floor_gate(scores: Sequence[float], floor: float) -> dict[str, Any]:
+    """BC's per-seed ``scores`` against a floor's one deterministic ``floor`` score (fitted
+    on the training split, no seed): the mean difference, its 95 % t interval over seeds
+    (None with one seed) and whether it is beyond noise (the interval above 0; one seed:
+    the difference above 0). The gate of every learner comparison (issue 32 §1)."""
+    diffs = [float(v) - float(floor) for v in scores]
+    interval = t_interval(diffs)
+    beyond = bool(interval[0] > 0) if interval is not None else bool(min(diffs) > 0)
+    return {"score": float(floor), "difference": float(np.mean(diffs)),
+            "low": interval[0] if interval else None,
+            "high": interval[1] if interval else None, "beyond_noise": beyond}  # fmt: skip
 
 
 def below_floor(check: dict[str, Any] | None) -> bool:

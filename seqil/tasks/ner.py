@@ -39,6 +39,8 @@ if TYPE_CHECKING:
 
 TAG_SCHEMES = ("iob2", "iob1", "bioes", "auto")
 NER_ORACLES = ("hamming", "span")
+#: What a source word outside the vocabulary becomes with ``unknown_shapes`` (``word_shape``).
+UNKNOWN_SHAPES = ("<unk:Xx>", "<unk:X>", "<unk:x>", "<unk:d>", "<unk:p>")
 _PREFIXES = {"iob1": ("B", "I"), "iob2": ("B", "I"), "bioes": ("B", "I", "E", "S")}
 # BIOES -> IOB2 prefix map: a single-token chunk begins, an end continues.
 _BIOES_TO_IOB2 = {"B": "B", "I": "I", "E": "I", "S": "B"}
@@ -110,6 +112,14 @@ class NEROptions(TaskOptions):
             "split into entity-type tasks (a task family). None: every type"
         },
     )
+    unknown_shapes: bool = field(
+        default=False,
+        metadata={
+            "help": "a source word outside the trained vocabulary becomes one of "
+            "UNKNOWN_SHAPES (capitalised, upper case, lower case, with a digit, no letter) "
+            "instead of <unk>: case is the strongest cue NER has for a word never seen"
+        },
+    )
     synthetic_sizes: tuple[int, int, int] = field(
         default=(400, 100, 100),
         metadata={"help": "sentences in the synthetic default train / validation / test splits"},
@@ -164,6 +174,21 @@ class NEROptions(TaskOptions):
 
 
 # ---------------------------------------------------------------------------- tag schemes
+
+
+def word_shape(word: str) -> str:
+    """The ``UNKNOWN_SHAPES`` class of ``word``: ``<unk:d>`` with a digit, ``<unk:p>`` with
+    no letter, ``<unk:X>`` two or more letters all upper case, ``<unk:Xx>`` a capital first,
+    else ``<unk:x>`` — the coarse word features of Bikel et al. (1999, Table 3.1) that carry
+    over to a word no training sentence had."""
+    if any(c.isdigit() for c in word):
+        return "<unk:d>"
+    letters = [c for c in word if c.isalpha()]
+    if not letters:
+        return "<unk:p>"
+    if len(letters) > 1 and all(c.isupper() for c in letters):
+        return "<unk:X>"
+    return "<unk:Xx>" if letters[0].isupper() else "<unk:x>"
 
 
 def parse_tag(tag: str, prefixes: Sequence[str]) -> tuple[str, str] | None:
@@ -281,6 +306,7 @@ class NERTask(Task):
         # A given label set keeps its order (it may mirror a model's id2label); a derived one
         # is sorted so that it does not depend on the order the data came in.
         self._labels: list[str] = list(labels) if labels is not None else []
+        self._known_cache: tuple[tuple[int, int], frozenset[str] | None] | None = None
 
     @property
     def oracle_name(self) -> str:  # type: ignore[override]
@@ -459,7 +485,7 @@ class NERTask(Task):
             kind="word",
             vocab_size=vocab_size,
             min_frequency=min_frequency,
-            extra_tokens=self._labels,
+            extra_tokens=[*self._labels, *(UNKNOWN_SHAPES if self.options.unknown_shapes else ())],
         )
         self.tokenizer = tokenizer
         return tokenizer
@@ -475,6 +501,7 @@ class NERTask(Task):
         # Cut words and tags together so that the source and the labels keep one tag per word
         # (what the action mask and the Hamming oracle assume).
         keep = min(self.max_source_length, self.max_target_length) - 1
+        known = self._known_words(tokenizer)
         sources, targets = [], []
         for source, target in zip(batch["source"], batch["target"], strict=True):
             words, tags = source.split(), target.split()
@@ -482,7 +509,10 @@ class NERTask(Task):
                 raise SeqilError(f"{len(words)} words but {len(tags)} tags in {source!r}")
             if len(words) > keep:
                 self._note_cut(1)
-            sources.append(" ".join(words[:keep]))
+            words = words[:keep]
+            if known is not None:
+                words = [w if w in known else word_shape(w) for w in words]
+            sources.append(" ".join(words))
             targets.append(" ".join(tags[:keep]))
         inputs = tokenizer(sources)
         labels = tokenizer(text_target=targets)
@@ -491,6 +521,18 @@ class NERTask(Task):
             "attention_mask": inputs["attention_mask"],
             "labels": labels["input_ids"],
         }
+
+    def _known_words(self, tokenizer: Any) -> frozenset[str] | None:
+        """The tokenizer's words when it has the ``UNKNOWN_SHAPES`` tokens (one built with
+        ``unknown_shapes``, or a run saved with it), else None: encoding then maps every
+        other word to its shape. Cached per tokenizer and size."""
+        key = (id(tokenizer), len(tokenizer))
+        if self._known_cache is not None and self._known_cache[0] == key:
+            return self._known_cache[1]
+        vocab = tokenizer.get_vocab()
+        known = frozenset(vocab) if all(shape in vocab for shape in UNKNOWN_SHAPES) else None
+        self._known_cache = (key, known)
+        return known
 
     def tokenizer_problem(self, tokenizer: Any) -> str | None:
         """The first label that is not a single token of ``tokenizer`` (a tag the policy

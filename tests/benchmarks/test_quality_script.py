@@ -67,34 +67,29 @@ def _summarize_run(folder: Path, test_examples: int):
     return task, train, tokenizer
 
 
-def test_summarisation_floor_is_a_random_extract_beside_lead_k(quality, tmp_path: Path) -> None:
-    """The trivial policies printed for summarisation: the random extract (the floor) and
-    lead-k (the reference), both k = the training summaries' mean length, scored by hand."""
+def test_summarisation_floors_are_lead_k_chosen_on_dev_beside_a_random_extract(
+    quality, tmp_path: Path
+) -> None:
+    """The report's floors are the studies' (``seqil.study.baselines``): lead-k, k chosen on
+    dev, first (the gate), the random extract beside it; lead-k scored here by hand."""
+    from seqil.mdp.batching import strip_reference
     from seqil.metrics import get_metric
-    from seqil.study.baselines import random_extract
 
-    task, train, _ = _summarize_run(tmp_path, test_examples=10)
-    scores = quality.trivial_baselines("summarize", tmp_path)
-    k = round(float(np.mean([len(r[0].split()) for r in train["references"]])))
+    task, _, tokenizer = _summarize_run(tmp_path, test_examples=10)
+    floors = quality.run_floors(tmp_path)
+    assert floors["trivial"]["name"].startswith("random extract")
+    strongest = floors["strongest"]
+    k = strongest["fit"]["k"]
+    assert strongest["name"].startswith(f"lead-{k} ")
+    assert strongest["fit"]["dev"][str(k)] == max(strongest["fit"]["dev"].values())
     test = task.load(split="test").select(range(10))
+    encoded = task.encode(test, tokenizer)
+    eos, pad = tokenizer.eos_token_id, tokenizer.pad_token_id
+    leads = [strip_reference(x, eos, pad)[:k] for x in encoded["input_ids"]]
     metric = get_metric("rougeL")
-    words = [s.split() for s in test["source"]]
-    lead = np.mean(
-        [
-            metric.score(" ".join(w[:k]), list(r))
-            for w, r in zip(words, test["references"], strict=True)
-        ]
-    )
-    drawn = np.mean(
-        [
-            metric.score(" ".join(e), list(r))
-            for e, r in zip(random_extract(words, k), test["references"], strict=True)
-        ]
-    )
-    assert scores == {
-        f"random extract ({k} source words in order)": pytest.approx(drawn),
-        f"lead-{k} (first {k} source words; a reference, not the floor)": pytest.approx(lead),
-    }
+    by_hand = np.mean([metric.score(task.decode(o, tokenizer), list(r))
+                       for o, r in zip(leads, test["references"], strict=True)])  # fmt: skip
+    assert strongest["metrics"]["rougeL"] == pytest.approx(by_hand)
 
 
 def test_summarisation_degeneration_reads_the_predictions(quality, tmp_path: Path) -> None:

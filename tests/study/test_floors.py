@@ -110,3 +110,21 @@ def test_floors_refuse_what_has_none(tmp_path: Path, capsys) -> None:
     code = main(["evaluate", "--model", str(tmp_path / "m"), "--floors"])
     err = capsys.readouterr().err
     assert code == 2 and "--floors needs a run of one of the tasks" in err
+
+
+def test_floor_gate_is_a_t_interval_of_the_per_seed_differences() -> None:
+    import math
+
+    from scipy import stats
+
+    from seqil.study.report import floor_gate
+
+    gate = floor_gate([0.30, 0.32, 0.34], 0.25)
+    half = stats.t.ppf(0.975, 2) * 0.02 / math.sqrt(3)  # the differences' std is 0.02
+    assert gate["difference"] == pytest.approx(0.07)
+    assert (gate["low"], gate["high"]) == (pytest.approx(0.07 - half), pytest.approx(0.07 + half))
+    assert gate["beyond_noise"]
+    # Above the floor on average but not beyond seed noise: the gate fails.
+    assert not floor_gate([0.20, 0.40, 0.28], 0.25)["beyond_noise"]
+    one = floor_gate([0.26], 0.25)
+    assert one["low"] is None and one["beyond_noise"]

@@ -414,3 +414,40 @@ def test_script_data_sets_fall_back_to_the_parquet_export(monkeypatch: pytest.Mo
     monkeypatch.setattr(datasets, "load_dataset", fake)
     data = get_task("ner").load("wnut_17", split="test")
     assert calls == [None, "refs/convert/parquet"] and len(data) == 2
+
+
+def test_word_shape_by_hand() -> None:
+    from seqil.tasks.ner import word_shape
+
+    expected = {"Paris": "<unk:Xx>", "NATO": "<unk:X>", "A": "<unk:Xx>", "mayor": "<unk:x>",
+                "1990s": "<unk:d>", "F-16": "<unk:d>", "--": "<unk:p>", "McDonald": "<unk:Xx>",
+                "iPhone": "<unk:x>", "É.U.": "<unk:X>"}  # fmt: skip
+    assert {word: word_shape(word) for word in expected} == expected
+
+
+def test_unknown_shapes_encode_an_unseen_word_by_its_shape() -> None:
+    from seqil.tasks.ner import UNKNOWN_SHAPES
+
+    rows = datasets.Dataset.from_dict({
+        "source": ["Anna lives in Rome", "Bob visits NATO in 1990"],
+        "target": ["B-PER O O B-LOC", "B-PER O B-ORG O O"],
+    })  # fmt: skip
+    unseen = datasets.Dataset.from_dict(
+        {"source": ["Zorblax lives in UNICEF since 2001 --"], "target": ["B-PER O O B-ORG O O O"]}
+    )
+    shaped = get_task("ner", unknown_shapes=True, label_names=["O", "B-PER", "I-PER", "B-LOC",
+                      "I-LOC", "B-ORG", "I-ORG"])  # fmt: skip
+    tokenizer = shaped.build_tokenizer(rows)
+    ids = shaped.encode(unseen, tokenizer)[0]["input_ids"]
+    tokens = tokenizer.convert_ids_to_tokens(ids)
+    assert tokens[:7] == ["<unk:Xx>", "lives", "in", "<unk:X>", "<unk:x>", "<unk:d>", "<unk:p>"]
+    assert all(len(tokenizer.tokenize(shape)) == 1 for shape in UNKNOWN_SHAPES)
+    assert len(ids) == len(shaped.encode(unseen, tokenizer)[0]["labels"])  # one tag per word
+    # Off (the default), the same words are <unk>, and the tokenizer has no shape tokens.
+    plain = get_task("ner", label_names=shaped.label_names)
+    plain_tokenizer = plain.build_tokenizer(rows)
+    plain_ids = plain.encode(unseen, plain_tokenizer)[0]["input_ids"]
+    assert plain_tokenizer.convert_ids_to_tokens(plain_ids)[0] == plain_tokenizer.unk_token
+    assert "<unk:Xx>" not in plain_tokenizer.get_vocab()
+    # A tokenizer with the shapes (a saved run's) maps words by shape whatever the option.
+    assert plain.encode(unseen, tokenizer)[0]["input_ids"] == ids
