@@ -11,7 +11,11 @@ out), on this machine's threads. Any ``seqil train`` option passes through.
         --points 250,500,1000,1500 --seeds 0 --out runs/curve-ner -- \\
         --d-model 128 --learning-rate 0.002 --max-eval-examples 1000
 
-Writes OUT/curve.json (every point: seed, steps, minutes, the metrics) and OUT/curve.png.
+Writes OUT/curve.json (every point: seed, steps, minutes, the metrics) and OUT/curve.png,
+after every seed (a rerun skips the seeds already there). With ``--test`` each seed's final
+policy is also scored on the whole test split, beside the floors on it (``test_rows``,
+``test_floors``): the recipe's test figure from the same runs. Seeds run in separate
+processes (one per core) are joined with ``--merge OUT A/curve.json B/curve.json``.
 """
 
 from __future__ import annotations
@@ -31,6 +35,14 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     parser.add_argument("--points", default="250,500,1000", help="steps, comma-separated")
     parser.add_argument("--seeds", default="0", help="seeds, comma-separated")
     parser.add_argument("--out", required=True, help="folder for curve.json and curve.png")
+    parser.add_argument("--test", action="store_true", help="score each final policy on test")
+    parser.add_argument(
+        "--merge",
+        nargs="+",
+        default=None,
+        metavar="CURVE_JSON",
+        help="join these curve.json files (same task and points) into --out",
+    )
     args, rest = parser.parse_known_args(argv)
     rest = [r for r in rest if r != "--"]
     return args, rest
@@ -81,18 +93,32 @@ def run_seed(args: argparse.Namespace, extra: list[str], seed: int, points: list
     trainer = make_trainer(prepared, prepared.train.select_columns(["input_ids", "labels"]))
     trainer.add_callback(Points())
     trainer.train()
-    return prepared, rows
+    test = None
+    if args.test:
+        prepared.model.eval()
+        raw = prepared.task.load(config.source, split="test")
+        encoded = prepared.task.encode(raw, prepared.tokenizer)
+        metrics, _ = evaluate_policy(prepared, encoded, raw)
+        test = {"seed": seed, "steps": points[-1], **{k: float(v) for k, v in metrics.items()}}
+        metric = HEADLINE.get(args.task, "score")
+        print(f"seed {seed} test  {metric} {metrics.get(metric, float('nan')):.4f}", flush=True)
+    return prepared, rows, test
 
 
-def floors_of(prepared: Any) -> dict[str, Any]:
-    """The strongest and trivial floors on the same dev rows, fitted on the run's train."""
+def floors_of(prepared: Any, split: str | None = None) -> dict[str, Any]:
+    """The strongest and trivial floors on the run's dev rows (or the whole ``split``),
+    fitted on the run's train."""
     from seqil.study.baselines import split_floors
 
     config = prepared.config
-    loaded = {"task": prepared.task, "tokenizer": prepared.tokenizer, "raw": prepared.eval_raw,
-              "encoded": prepared.eval, "source": config.source,
+    raw, encoded = prepared.eval_raw, prepared.eval
+    if split is not None:
+        raw = prepared.task.load(config.source, split=split)
+        encoded = prepared.task.encode(raw, prepared.tokenizer)
+    loaded = {"task": prepared.task, "tokenizer": prepared.tokenizer, "raw": raw,
+              "encoded": encoded, "source": config.source,
               "saved": {"max_train_examples": config.max_train_examples}}  # fmt: skip
-    return split_floors(loaded, split=config.eval_split)
+    return split_floors(loaded, split=split or config.eval_split)
 
 
 def plot(report: dict[str, Any], path: Path) -> None:
@@ -124,23 +150,63 @@ def plot(report: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
+def write(report: dict[str, Any], out: Path) -> None:
+    from seqil.runs import write_json_atomic
+
+    write_json_atomic(out / "curve.json", report)
+    plot(report, out / "curve.png")
+
+
+def merge(out: Path, paths: list[str]) -> dict[str, Any]:
+    """One report from several runs' curve.json (seeds run in separate processes)."""
+    reports = [json.loads(Path(p).read_text(encoding="utf-8")) for p in paths]
+    first = reports[0]
+    for other, path in zip(reports[1:], paths[1:], strict=True):
+        for key in ("task", "data", "points", "options", "examples"):
+            if other[key] != first[key]:
+                raise SystemExit(f"{path}: {key} differs from {paths[0]}'s")
+    start = first["points"][0]
+    seeds = [r["seed"] for report in reports for r in report["rows"] if r["steps"] == start]
+    if len(set(seeds)) != len(seeds):
+        raise SystemExit(f"a seed appears twice among {', '.join(paths)}")
+    merged = {**first, "rows": [r for report in reports for r in report["rows"]],
+              "test_rows": [r for rep in reports for r in rep.get("test_rows", [])]}  # fmt: skip
+    write(merged, out)
+    return merged
+
+
 def main(argv: list[str] | None = None) -> int:
     args, extra = parse(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.merge:
+        merge(out, args.merge)
+        print(f"written: {out / 'curve.json'}, {out / 'curve.png'}")
+        return 0
     points = sorted({int(p) for p in args.points.split(",") if p.strip()})
     if not points or points[0] < 1:
         raise SystemExit("--points: positive step counts, comma-separated")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    rows, prepared = [], None
+    report: dict[str, Any] = {"task": args.task, "data": args.data, "points": points,
+                              "options": extra, "rows": [], "test_rows": []}  # fmt: skip
+    path = out / "curve.json"
+    if path.is_file():  # a rerun: keep the seeds already measured with these options
+        saved = json.loads(path.read_text(encoding="utf-8"))
+        if any(saved.get(k) != report[k] for k in ("task", "data", "points", "options")):
+            raise SystemExit(f"{path} holds a curve with other options; give another --out")
+        report = saved
+    done = {r["seed"] for r in report["rows"]}
     for seed in (int(s) for s in args.seeds.split(",")):
-        prepared, mine = run_seed(args, extra, seed, points)
-        rows += mine
-    assert prepared is not None
-    report = {"task": args.task, "data": args.data, "points": points, "options": extra,
-              "examples": len(prepared.eval_raw), "rows": rows,
-              "floors": floors_of(prepared)}  # fmt: skip
-    (out / "curve.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
-    plot(report, out / "curve.png")
+        if seed in done:
+            print(f"seed {seed}: already in {path}", flush=True)
+            continue
+        prepared, mine, test = run_seed(args, extra, seed, points)
+        report["rows"] += mine
+        report["examples"] = len(prepared.eval_raw)
+        report.setdefault("floors", floors_of(prepared))
+        if test is not None:
+            report["test_rows"].append(test)
+            report.setdefault("test_floors", floors_of(prepared, "test"))
+        write(report, out)
     floors = report["floors"]
     for key in ("strongest", "trivial"):
         if floors.get(key):
