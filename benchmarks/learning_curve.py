@@ -35,6 +35,7 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     parser.add_argument("--points", default="250,500,1000", help="steps, comma-separated")
     parser.add_argument("--seeds", default="0", help="seeds, comma-separated")
     parser.add_argument("--out", required=True, help="folder for curve.json and curve.png")
+    parser.add_argument("--config", default=None, help="a BC recipe (YAML); options override it")
     parser.add_argument("--test", action="store_true", help="score each final policy on test")
     parser.add_argument(
         "--merge",
@@ -62,7 +63,7 @@ def run_seed(args: argparse.Namespace, extra: list[str], seed: int, points: list
             "--report-to", "none", "--logging-steps", str(10**9), *extra]  # fmt: skip
     if args.data:
         argv += ["--data", args.data]
-    config = parse_config(BCConfig, argv, algo="bc")
+    config = parse_config(BCConfig, argv, yaml_file=args.config, algo="bc")
     prepared = prepare(config)
     rows: list[dict[str, Any]] = []
 
@@ -162,7 +163,7 @@ def merge(out: Path, paths: list[str]) -> dict[str, Any]:
     reports = [json.loads(Path(p).read_text(encoding="utf-8")) for p in paths]
     first = reports[0]
     for other, path in zip(reports[1:], paths[1:], strict=True):
-        for key in ("task", "data", "points", "options", "examples"):
+        for key in ("task", "data", "points", "config", "options", "examples"):
             if other[key] != first[key]:
                 raise SystemExit(f"{path}: {key} differs from {paths[0]}'s")
     start = first["points"][0]
@@ -187,11 +188,12 @@ def main(argv: list[str] | None = None) -> int:
     if not points or points[0] < 1:
         raise SystemExit("--points: positive step counts, comma-separated")
     report: dict[str, Any] = {"task": args.task, "data": args.data, "points": points,
-                              "options": extra, "rows": [], "test_rows": []}  # fmt: skip
+                              "config": args.config, "options": extra, "rows": [],
+                              "test_rows": []}  # fmt: skip
     path = out / "curve.json"
     if path.is_file():  # a rerun: keep the seeds already measured with these options
         saved = json.loads(path.read_text(encoding="utf-8"))
-        if any(saved.get(k) != report[k] for k in ("task", "data", "points", "options")):
+        if any(saved.get(k) != report[k] for k in ("task", "data", "points", "config", "options")):
             raise SystemExit(f"{path} holds a curve with other options; give another --out")
         report = saved
     done = {r["seed"] for r in report["rows"]}

@@ -113,7 +113,7 @@ class NEROptions(TaskOptions):
         },
     )
     unknown_shapes: bool = field(
-        default=False,
+        default=True,
         metadata={
             "help": "a source word outside the trained vocabulary becomes one of "
             "UNKNOWN_SHAPES (capitalised, upper case, lower case, with a digit, no letter) "

@@ -435,7 +435,7 @@ def test_unknown_shapes_encode_an_unseen_word_by_its_shape() -> None:
     unseen = datasets.Dataset.from_dict(
         {"source": ["Zorblax lives in UNICEF since 2001 --"], "target": ["B-PER O O B-ORG O O O"]}
     )
-    shaped = get_task("ner", unknown_shapes=True, label_names=["O", "B-PER", "I-PER", "B-LOC",
+    shaped = get_task("ner", label_names=["O", "B-PER", "I-PER", "B-LOC",
                       "I-LOC", "B-ORG", "I-ORG"])  # fmt: skip
     tokenizer = shaped.build_tokenizer(rows)
     ids = shaped.encode(unseen, tokenizer)[0]["input_ids"]
@@ -443,8 +443,8 @@ def test_unknown_shapes_encode_an_unseen_word_by_its_shape() -> None:
     assert tokens[:7] == ["<unk:Xx>", "lives", "in", "<unk:X>", "<unk:x>", "<unk:d>", "<unk:p>"]
     assert all(len(tokenizer.tokenize(shape)) == 1 for shape in UNKNOWN_SHAPES)
     assert len(ids) == len(shaped.encode(unseen, tokenizer)[0]["labels"])  # one tag per word
-    # Off (the default), the same words are <unk>, and the tokenizer has no shape tokens.
-    plain = get_task("ner", label_names=shaped.label_names)
+    # Off, the same words are <unk>, and the tokenizer has no shape tokens.
+    plain = get_task("ner", unknown_shapes=False, label_names=shaped.label_names)
     plain_tokenizer = plain.build_tokenizer(rows)
     plain_ids = plain.encode(unseen, plain_tokenizer)[0]["input_ids"]
     assert plain_tokenizer.convert_ids_to_tokens(plain_ids)[0] == plain_tokenizer.unk_token
