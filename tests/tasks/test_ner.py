@@ -3,6 +3,8 @@ tokenizer (one id per tag), encoding and the action mask."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import datasets
 import pytest
 import torch
@@ -451,3 +453,48 @@ def test_unknown_shapes_encode_an_unseen_word_by_its_shape() -> None:
     assert "<unk:Xx>" not in plain_tokenizer.get_vocab()
     # A tokenizer with the shapes (a saved run's) maps words by shape whatever the option.
     assert plain.encode(unseen, tokenizer)[0]["input_ids"] == ids
+
+
+def _conll2003_sentences(rng, count: int) -> str:
+    """``count`` CoNLL-2003-style sentences (word POS chunk NE, IOB1, every type incl. MISC)
+    under -DOCSTART- lines."""
+    names = {"PER": ["Peter", "Anna"], "LOC": ["Bonn", "Paris"], "ORG": ["EU", "NATO"],
+             "MISC": ["German", "Olympic"]}  # fmt: skip
+    out = ["-DOCSTART- -X- -X- O", ""]
+    for index in range(count):
+        kind = ["PER", "LOC", "ORG", "MISC"][index % 4]
+        first = names[kind][int(rng.integers(2))]
+        out += [f"{first} NNP I-NP I-{kind}", "said VBD I-VP O", "today NN I-NP O", ""]
+        if index % 5 == 4:
+            out += ["-DOCSTART- -X- -X- O", ""]
+    return "\n".join(out) + "\n"
+
+
+@pytest.mark.parametrize("layout", ["eng", "txt"])
+def test_the_recipe_runs_unchanged_on_a_conll2003_folder(write, tmp_path, layout: str) -> None:
+    """Issue 32 §3: ``tasks/ner/configs/bc.yaml`` on CoNLL-2003 files (four columns, IOB1,
+    -DOCSTART-, MISC), either name set, with no WikiANN assumption."""
+    import json
+
+    import numpy as np
+
+    from seqil.cli.main import main
+
+    repo = Path(__file__).resolve().parents[2]
+
+    rng = np.random.default_rng(0)
+    names = {"eng": ("eng.train", "eng.testa", "eng.testb"),
+             "txt": ("train.txt", "valid.txt", "test.txt")}[layout]  # fmt: skip
+    for name, count in zip(names, (40, 8, 8), strict=True):
+        write(f"c/{name}", _conll2003_sentences(rng, count))
+    run = tmp_path / "run"
+    argv = ["train", "--config", str(repo / "tasks/ner/configs/bc.yaml"),
+            "--data", str(tmp_path / "c"), "--output-dir", str(run), "--max-steps", "3",
+            "--d-model", "16", "--disable-tqdm", "true", "--report-to", "none"]  # fmt: skip
+    assert main(argv) == 0
+    metrics = json.loads((run / "metrics.json").read_text(encoding="utf-8"))
+    assert metrics["train_steps"] == 3 and metrics["examples"] == 8
+    saved = json.loads((run / "config.seqil.json").read_text(encoding="utf-8"))
+    assert saved["learning_rate"] == 0.002  # the recipe's, not a default
+    labels = get_task("ner").load(tmp_path / "c", split="train")["target"]
+    assert {"B-MISC", "B-PER", "B-LOC", "B-ORG"} <= {t for row in labels for t in row.split()}
