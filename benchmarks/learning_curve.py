@@ -38,6 +38,11 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     parser.add_argument("--config", default=None, help="a BC recipe (YAML); options override it")
     parser.add_argument("--test", action="store_true", help="score each final policy on test")
     parser.add_argument(
+        "--table",
+        action="store_true",
+        help="print --out's curve.json as a markdown table (means, t intervals)",
+    )
+    parser.add_argument(
         "--merge",
         nargs="+",
         default=None,
@@ -176,9 +181,65 @@ def merge(out: Path, paths: list[str]) -> dict[str, Any]:
     return merged
 
 
+def _mean_interval(values: list[float]) -> str:
+    from seqil.study.report import t_interval
+
+    mean = sum(values) / len(values)
+    interval = t_interval(values)
+    if interval is None:
+        return f"{mean:.3f} (1 seed)"
+    return f"{mean:.3f} [{interval[0]:.3f}, {interval[1]:.3f}]"
+
+
+def table(report: dict[str, Any]) -> str:
+    """The curve as markdown: per point the headline metric's mean and 95 % t interval over
+    seeds, the TF / FR error and the minutes; then each test row and the floors."""
+    metric = report["floors"]["metric"]
+    seeds = sorted({r["seed"] for r in report["rows"]})
+    counted = f"{len(seeds)} seed" + "s" * (len(seeds) > 1)
+    lines = [f"| steps | dev {metric}, mean [95 % t, {counted}] | TF / FR error | "
+             "minutes (mean) |", "|---|---|---|---|"]  # fmt: skip
+    for steps in report["points"]:
+        at = [r for r in report["rows"] if r["steps"] == steps]
+        if not at:
+            continue
+        tf = sum(r["tf_error"] for r in at) / len(at)
+        fr = sum(r["fr_error"] for r in at) / len(at)
+        minutes = sum(r["minutes"] for r in at) / len(at)
+        lines.append(f"| {steps:,} | {_mean_interval([r[metric] for r in at])} | "
+                     f"{tf:.3f} / {fr:.3f} | {minutes:.1f} |")  # fmt: skip
+    for split, key in (("dev", "floors"), ("test", "test_floors")):
+        floors = report.get(key) or {}
+        for which in ("strongest", "trivial"):
+            if floors.get(which):
+                value = floors[which]["metrics"][metric]
+                lines.append(f"\n{split} {which} floor ({floors[which]['name']}): {value:.3f}")
+    tests = report.get("test_rows") or []
+    if tests:
+        values = [r[metric] for r in tests]
+        lines.append(
+            f"\ntest {metric} at {tests[0]['steps']:,} steps ({len(tests)} seeds: "
+            + ", ".join(f"{v:.3f}" for v in values)
+            + f"): {_mean_interval(values)}"
+        )
+        best = (report.get("test_floors") or {}).get("strongest")
+        if best:
+            from seqil.study.report import floor_gate
+
+            gate = floor_gate(values, best["metrics"][metric])
+            interval = ("" if gate["low"] is None
+                        else f" [{gate['low']:+.3f}, {gate['high']:+.3f}]")  # fmt: skip
+            lines.append(f"test − the strongest floor, paired over seeds: "
+                         f"{gate['difference']:+.3f}{interval}")  # fmt: skip
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     args, extra = parse(argv)
     out = Path(args.out)
+    if args.table:
+        print(table(json.loads((out / "curve.json").read_text(encoding="utf-8"))))
+        return 0
     out.mkdir(parents=True, exist_ok=True)
     if args.merge:
         merge(out, args.merge)

@@ -48,5 +48,11 @@ def test_test_scores_a_rerun_skips_done_seeds_and_merge_joins(tmp_path: Path, ca
     assert script.main(["--task", "descramble", "--out", str(merged), "--merge", *files]) == 0
     report = json.loads((merged / "curve.json").read_text(encoding="utf-8"))
     assert sorted(r["seed"] for r in report["test_rows"]) == [0, 1]
+    capsys.readouterr()
+    assert script.main(["--task", "descramble", "--out", str(merged), "--table"]) == 0
+    printed = capsys.readouterr().out
+    assert "| 2 | " in printed and "2 seeds]" in printed
+    assert "test token_kendall_tau at 2 steps (2 seeds: " in printed
+    assert "test − the strongest floor, paired over seeds: " in printed
     with pytest.raises(SystemExit, match="appears twice"):
         script.main(["--task", "descramble", "--out", str(merged), "--merge", files[0], files[0]])
