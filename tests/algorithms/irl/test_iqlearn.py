@@ -66,12 +66,28 @@ def _train(algo: str, out: Path, *extra: str) -> None:
 def test_lambda_zero_over_the_vocabulary_trains_exactly_as_bc(tmp_path: Path) -> None:
     from safetensors.torch import load_file
 
-    _train("bc", tmp_path / "bc")
+    _train("bc", tmp_path / "bc", "--action-softmax", "full")
     _train("iqlearn", tmp_path / "iq", "--iq-lambda", "0", "--iq-action-set", "vocabulary")
     bc = load_file(str(tmp_path / "bc" / "model.safetensors"))
     iq = load_file(str(tmp_path / "iq" / "model.safetensors"))
     assert bc.keys() == iq.keys()
     assert all(torch.equal(bc[k], iq[k]) for k in bc)
+    # Over the allowed actions, λ = 0 is BC with the allowed softmax (its default here: the
+    # descrambling bag), computed another way (masked full logits against the candidate
+    # head). SGD, so that float rounding stays rounding (Adam's first step moves every weight
+    # by ±lr whatever the size of its gradient, rounding noise included).
+    sgd = ("--optim", "sgd")
+    _train("bc", tmp_path / "bc_allowed", *sgd)
+    _train("bc", tmp_path / "bc_full", *sgd, "--action-softmax", "full")
+    _train("iqlearn", tmp_path / "iq_allowed", *sgd, "--iq-lambda", "0",
+           "--iq-action-set", "allowed")  # fmt: skip
+    bc_allowed, bc_full, iq_allowed = (
+        load_file(str(tmp_path / name / "model.safetensors"))
+        for name in ("bc_allowed", "bc_full", "iq_allowed")
+    )
+    gap = max(float((bc_allowed[k] - iq_allowed[k]).abs().max()) for k in bc)
+    softmaxes = max(float((bc_allowed[k] - bc_full[k]).abs().max()) for k in bc)
+    assert gap < 1e-6 and softmaxes > 1e-4, (gap, softmaxes)
     # λ > 0 changes them.
     _train("iqlearn", tmp_path / "iq1", "--iq-lambda", "1", "--iq-action-set", "vocabulary")
     changed = load_file(str(tmp_path / "iq1" / "model.safetensors"))
