@@ -148,7 +148,7 @@ def plot(report: dict[str, Any], path: Path) -> None:
         ax.set_xlabel("gradient steps" if x == "steps" else "training CPU-minutes")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel(f"dev {metric}")
-    axes[1].legend(fontsize=7, loc="lower right")
+    axes[1].legend(fontsize=7, loc="center right")
     fig.suptitle(f"BC learning curve: {report['task']} ({report['data'] or 'embedded data'}), "
                  f"dev split, first {report['examples']} examples", fontsize="medium")  # fmt: skip
     fig.tight_layout()
@@ -217,8 +217,9 @@ def table(report: dict[str, Any]) -> str:
     tests = report.get("test_rows") or []
     if tests:
         values = [r[metric] for r in tests]
+        counted = f"{len(tests)} seed" + "s" * (len(tests) > 1)
         lines.append(
-            f"\ntest {metric} at {tests[0]['steps']:,} steps ({len(tests)} seeds: "
+            f"\ntest {metric} at {tests[0]['steps']:,} steps ({counted}: "
             + ", ".join(f"{v:.3f}" for v in values)
             + f"): {_mean_interval(values)}"
         )
