@@ -15,11 +15,28 @@ import argparse
 import json
 import sys
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 
-def main(argv: list[str] | None = None) -> int:
+@contextmanager
+def one_step_run(train_argv: list[str], what: str) -> Iterator[Path]:
+    """A scratch run folder trained for one step with ``train_argv`` (``seqil train``'s
+    options, ``--output-dir`` left out): the tokenizer a study's cells trained, rebuilt
+    (it depends on the data and the options, not on training), for the floors."""
     from seqil.cli.main import main as seqil
+
+    with tempfile.TemporaryDirectory() as scratch:
+        run = Path(scratch) / "run"
+        argv = ["train", *train_argv, "--output-dir", str(run), "--max-steps", "1",
+                "--max-eval-examples", "1", "--disable-tqdm", "true"]  # fmt: skip
+        if seqil(argv) != 0:
+            raise SystemExit(f"{what}: the one-step run failed")
+        yield run
+
+
+def main(argv: list[str] | None = None) -> int:
     from seqil.runs import write_json_atomic
     from seqil.study.baselines import ANCHORS_FILE, measure_floors
     from seqil.study.runner import tokenizer_digest
@@ -35,14 +52,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{key}: no BC seed-0 cell here; left as it is", flush=True)
             continue
         cell = json.loads(cell_file.read_text(encoding="utf-8"))
-        argv_ = list(cell["train_argv"])
+        argv_ = [a for a in cell["train_argv"] if a != "--resume"]
         at = argv_.index("--output-dir")
-        with tempfile.TemporaryDirectory() as scratch:
-            run = Path(scratch) / "run"
-            argv_[at + 1] = str(run)
-            argv_ = [a for a in argv_ if a != "--resume"]
-            if seqil(["train", *argv_, "--max-steps", "1", "--max-eval-examples", "1"]) != 0:
-                raise SystemExit(f"{key}: the one-step run failed")
+        argv_ = argv_[:at] + argv_[at + 2 :]
+        with one_step_run(argv_, key) as run:
             digest = tokenizer_digest(run)
             if digest != anchor["signature"]["tokenizer_digest"]:
                 raise SystemExit(f"{key}: the rebuilt tokenizer differs from the study's")

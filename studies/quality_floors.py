@@ -20,14 +20,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "studies"))
+from add_floors import one_step_run  # noqa: E402  (a sibling script: the shared one-step run)
 
 
 def main(argv: list[str] | None = None) -> int:
-    from seqil.cli.main import main as seqil
     from seqil.runs import write_json_atomic
     from seqil.study.baselines import HEADLINE, measure_floors
     from seqil.study.report import floor_gate
@@ -45,16 +45,10 @@ def main(argv: list[str] | None = None) -> int:
     if not cells:
         raise SystemExit(f"{study / 'cells'}: no bc-seed*.json")
     bc = {p.stem: json.loads(p.read_text(encoding="utf-8"))[metric] for p in cells}
-    with tempfile.TemporaryDirectory() as scratch:
-        run = Path(scratch) / "run"
-        # The BC cells' command (benchmarks/quality.py's run_one), one step.
-        code = seqil(["train", "--algo", "bc", "--config",
-                      str(REPO / f"tasks/{args.task}/configs/bc.yaml"), "--task", args.task,
-                      "--data", args.data, "--output-dir", str(run), "--eval-split", "test",
-                      "--max-eval-examples", "1", "--max-steps", "1", "--disable-tqdm", "true",
-                      *rest])  # fmt: skip
-        if code != 0:
-            raise SystemExit("the one-step run failed")
+    # The BC cells' command (benchmarks/quality.py's run_one), one step.
+    train = ["--algo", "bc", "--config", str(REPO / f"tasks/{args.task}/configs/bc.yaml"),
+             "--task", args.task, "--data", args.data, "--eval-split", "test", *rest]  # fmt: skip
+    with one_step_run(train, str(study)) as run:
         floors = measure_floors(run, split="test", max_examples=args.test_size)
     gate = floor_gate(list(bc.values()), floors["strongest"]["metrics"][metric])
     payload = {"format": "seqil.floors", "version": 1, "metric": metric,
