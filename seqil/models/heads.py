@@ -30,7 +30,9 @@ class CandidateHead(torch.nn.Module):
         self.candidates = candidates  # [B, K]
 
     def forward(self, hidden: torch.Tensor) -> torch.Tensor:
-        weight = self.head.weight[self.candidates]  # [B, K, d]
+        # embedding, not indexing: indexing's backward (index_put_ with accumulation) gave
+        # bitwise-different weights from run to run on two threads; embedding's does not.
+        weight = torch.nn.functional.embedding(self.candidates, self.head.weight)  # [B, K, d]
         logits = torch.einsum("bsd,bkd->bsk", hidden, weight.to(hidden.dtype))
         if self.head.bias is not None:
             logits = logits + self.head.bias[self.candidates][:, None, :]
