@@ -271,6 +271,33 @@ def trivial_by_origin(loaded: Any, metric: str) -> dict[str, float]:
     return out
 
 
+def strongest_by_origin(
+    loaded: Any, train_raw: Any, metric: str, *, per_origin: bool = False
+) -> dict[str, dict[str, Any]]:
+    """The task's strongest floor (``strongest_floor``) on each origin's rows of a pooled
+    split, scored by ``metric``: fitted on the whole pooled ``train_raw`` (what a policy
+    trained on the pool sees), or with ``per_origin`` on that origin's training rows alone
+    (what a policy told the origins sees). ``loaded``: a pooled task's split as in
+    ``trivial_by_origin``; ``{origin: {"name", "score", "fit"}}`` ({} without a floor)."""
+    from seqil.tasks.pooled import ORIGIN_COLUMN
+
+    task, tokenizer, raw, encoded = loaded.task, loaded.tokenizer, loaded.raw, loaded.encoded
+    origins, train_origins = list(raw[ORIGIN_COLUMN]), list(train_raw[ORIGIN_COLUMN])
+    out: dict[str, dict[str, Any]] = {}
+    for origin in dict.fromkeys(origins):
+        mine = [i for i, o in enumerate(origins) if o == origin]
+        train = train_raw
+        if per_origin:
+            train = train_raw.select([i for i, o in enumerate(train_origins) if o == origin])
+        floor = strongest_floor(task, tokenizer, train, None, raw.select(mine),
+                                encoded.select(mine), metric)  # fmt: skip
+        if floor is None:
+            return {}
+        out[origin] = {"name": floor["name"], "score": float(floor["metrics"][metric]),
+                       "fit": floor["fit"]}  # fmt: skip
+    return out
+
+
 # ---------------------------------------------------------------------- trivial policies
 def _all_o(loaded: dict[str, Any], references: list, sources: list) -> tuple[str, list] | None:
     tokenizer = loaded["tokenizer"]

@@ -412,15 +412,19 @@ def _bc_check(bc: dict[str, Any], anchors: dict[str, Any], margin: float) -> dic
     }
 
 
-def floor_gate(scores: Sequence[float], floor: float) -> dict[str, Any]:
-    """BC's per-seed ``scores`` against a floor's one deterministic ``floor`` score (fitted
-    on the training split, no seed): the mean difference, its 95 % t interval over seeds
+def floor_gate(scores: Sequence[float], floor: float | Sequence[float]) -> dict[str, Any]:
+    """BC's per-seed ``scores`` against a floor: one deterministic ``floor`` score (fitted
+    on the training split, no seed), or one per seed, paired with ``scores`` (a floor fitted
+    on each seed's own demonstrations). The mean difference, its 95 % t interval over seeds
     (None with one seed) and whether it is beyond noise (the interval above 0; one seed:
     the difference above 0). The gate of every learner comparison (issue 32 §1)."""
-    diffs = [float(v) - float(floor) for v in scores]
+    floors = [float(floor)] * len(scores) if np.isscalar(floor) else [float(f) for f in floor]
+    if len(floors) != len(scores):
+        raise ValueError(f"{len(scores)} scores paired with {len(floors)} per-seed floors")
+    diffs = [float(v) - f for v, f in zip(scores, floors, strict=True)]
     interval = t_interval(diffs)
     beyond = bool(interval[0] > 0) if interval is not None else bool(min(diffs) > 0)
-    return {"score": float(floor), "difference": float(np.mean(diffs)),
+    return {"score": float(np.mean(floors)), "difference": float(np.mean(diffs)),
             "low": interval[0] if interval else None,
             "high": interval[1] if interval else None, "beyond_noise": beyond}  # fmt: skip
 

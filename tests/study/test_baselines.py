@@ -203,3 +203,59 @@ def test_the_trivial_policy_by_origin_copies_each_origins_sources(tmp_path: Path
         assert value == pytest.approx(expected["token_kendall_tau"])
     # A trivial policy is not the reference: the copied source is not the sentence.
     assert all(value < 1.0 for value in scores.values())
+
+
+def test_the_strongest_floor_by_origin_fits_on_the_pool_or_on_each_origin(
+    tmp_path: Path,
+) -> None:
+    """On a pool of two descrambling experts: fitted on the pooled training rows, each
+    origin's score is the position sort fitted on every training target, applied to that
+    origin's test sources; with ``per_origin`` the sort is fitted on that origin's training
+    targets alone."""
+    import random
+    from types import SimpleNamespace
+
+    from seqil.mdp.batching import strip_reference
+    from seqil.study.baselines import PositionSort, strongest_by_origin
+    from seqil.tasks import get_task
+    from seqil.tasks.pooled import ORIGIN_COLUMN
+
+    rng = random.Random(0)
+    for name, words in (("a", "the cat sat on a mat by the door"),
+                        ("b", "we ran fast to catch an early train home")):  # fmt: skip
+        pool = words.split()
+        lines = [" ".join(rng.sample(pool, rng.randint(3, 7))) for _ in range(40)]
+        (tmp_path / f"{name}.txt").write_text("\n".join(lines) + "\n")
+    family = tmp_path / "pool.yaml"
+    options = "options: {dev_size: 8, test_size: 8}"
+    family.write_text(
+        f"name: p\ntasks:\n  - {{name: long, task: descramble, data: {tmp_path / 'a.txt'}, "
+        f"{options}}}\n  - {{name: short, task: descramble, data: {tmp_path / 'b.txt'}, "
+        f"{options}}}\n"
+    )
+    task = get_task("pooled", family=str(family))
+    train = task.load(split="train")
+    tok = task.build_tokenizer(train)
+    raw = task.load(split="validation")
+    encoded = task.encode(raw, tok)
+    loaded = SimpleNamespace(task=task, tokenizer=tok, raw=raw, encoded=encoded)
+    pooled = strongest_by_origin(loaded, train, "token_kendall_tau")
+    own = strongest_by_origin(loaded, train, "token_kendall_tau", per_origin=True)
+    assert set(pooled) == set(own) == {"long", "short"}
+    eos, pad = tok.eos_token_id, tok.pad_token_id
+    train_encoded = task.encode(train, tok)
+    targets = [strip_reference(x, eos, pad) for x in train_encoded["labels"]]
+    for origin in pooled:
+        mine = [i for i, o in enumerate(raw[ORIGIN_COLUMN]) if o == origin]
+        sources = [strip_reference(encoded[i]["input_ids"], eos, pad) for i in mine]
+        references = [strip_reference(encoded[i]["labels"], eos, pad) for i in mine]
+        for fit, scores in (("pool", pooled), ("own", own)):
+            rows = [t for t, o in zip(targets, train[ORIGIN_COLUMN], strict=True)
+                    if fit == "pool" or o == origin]  # fmt: skip
+            sorter = PositionSort.fit(rows, tok.unk_token_id)
+            expected = score_outputs(task, tok, raw.select(mine),
+                                     [sorter.order(s) for s in sources], references)  # fmt: skip
+            assert scores[origin]["score"] == pytest.approx(expected["token_kendall_tau"])
+            assert scores[origin]["name"].startswith("position sort")
+    # The short sentences' own fit knows fewer words than the pool's.
+    assert own["short"]["fit"]["tokens"] < pooled["short"]["fit"]["tokens"]

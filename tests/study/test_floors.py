@@ -128,3 +128,20 @@ def test_floor_gate_is_a_t_interval_of_the_per_seed_differences() -> None:
     assert not floor_gate([0.20, 0.40, 0.28], 0.25)["beyond_noise"]
     one = floor_gate([0.26], 0.25)
     assert one["low"] is None and one["beyond_noise"]
+
+
+def test_floor_gate_pairs_per_seed_floors_with_the_scores() -> None:
+    """A floor fitted on each seed's own demonstrations is paired with that seed's score:
+    the differences are per seed, so a floor that moves with the score cancels its noise."""
+    from seqil.study.report import floor_gate
+
+    scores, floors = [0.30, 0.50, 0.40], [0.25, 0.45, 0.35]
+    paired = floor_gate(scores, floors)
+    assert paired["difference"] == pytest.approx(0.05)
+    assert paired["score"] == pytest.approx(0.35)
+    assert paired["low"] == pytest.approx(0.05) and paired["high"] == pytest.approx(0.05)
+    assert paired["beyond_noise"]
+    # Against the floors' mean as one number the same scores are within noise.
+    assert not floor_gate(scores, 0.35)["beyond_noise"]
+    with pytest.raises(ValueError, match="3 scores paired with 2"):
+        floor_gate(scores, floors[:2])
