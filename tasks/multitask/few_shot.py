@@ -454,6 +454,12 @@ def export(out: Path, target: Path) -> None:
         if config.is_file():
             shutil.copy2(config, target / relative.parent / "config.seqil.json")
 
+    # The strongest floors beside the report (studies/multitask_floors.py; issue 32 §1).
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "studies"))
+    from multitask_floors import main as strongest_floors
+
+    strongest_floors([str(target)])
+
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -362,6 +362,12 @@ def export(args: argparse.Namespace, cells: list[dict[str, Any]], target: Path) 
             (dest / task_report.parent.name).mkdir(exist_ok=True)
             shutil.copy2(task_report, dest / task_report.parent.name / "report.json")
 
+    # The strongest floors beside the report (studies/multitask_floors.py; issue 32 §1).
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "studies"))
+    from multitask_floors import main as strongest_floors
+
+    strongest_floors([str(target)])
+
 
 if __name__ == "__main__":
     sys.exit(main())

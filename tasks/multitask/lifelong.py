@@ -393,6 +393,12 @@ def export(out: Path, target: Path, rows: dict[str, list[str]], seeds: int) -> N
             for record in ("lifelong.json", "metrics.json", "config.seqil.json"):
                 shutil.copy2(run_dir / record, dest / record)
 
+    # The strongest floors beside the report (studies/multitask_floors.py; issue 32 §1).
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "studies"))
+    from multitask_floors import main as strongest_floors
+
+    strongest_floors([str(target)])
+
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -421,6 +421,12 @@ def export(args: argparse.Namespace, target: Path) -> None:
             (target / relative.parent).mkdir(parents=True, exist_ok=True)
             shutil.copy2(path, target / relative)
 
+    # The strongest floors beside the report (studies/multitask_floors.py; issue 32 §1).
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "studies"))
+    from multitask_floors import main as strongest_floors
+
+    strongest_floors([str(target)])
+
 
 def main(argv: list[str] | None = None) -> int:
     from datasets.utils.logging import disable_progress_bar
