@@ -86,6 +86,13 @@ class ImitationConfig(Seq2SeqTrainingArguments):
     num_layers: int = field(
         default=2, metadata={"help": "encoder and decoder layers of the default tiny T5"}
     )
+    num_heads: int = field(
+        default=4, metadata={"help": "attention heads of the default tiny T5 (each d_kv wide)"}
+    )
+    d_kv: int = field(default=16, metadata={"help": "width of each attention head (T5's d_kv)"})
+    d_ff: int = field(
+        default=128, metadata={"help": "feed-forward width of the default tiny T5's layers"}
+    )
     dropout_rate: float = field(default=0.1, metadata={"help": "dropout of the default tiny T5"})
     max_train_examples: int | None = field(
         default=None, metadata={"help": "use only the first N training examples"}
@@ -162,7 +169,8 @@ class ImitationConfig(Seq2SeqTrainingArguments):
             )
         if self.tokenizer_kind not in TOKENIZER_KINDS:
             raise SeqilError(f"tokenizer_kind must be one of {TOKENIZER_KINDS}")
-        for name in ("vocab_size", "min_frequency", "d_model", "num_layers"):
+        for name in ("vocab_size", "min_frequency", "d_model", "num_layers", "num_heads", "d_kv",
+                     "d_ff"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise SeqilError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.dropout_rate < 1.0:

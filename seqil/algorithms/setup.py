@@ -117,6 +117,9 @@ def prepare(
             d_model=config.d_model,
             num_layers=config.num_layers,
             num_decoder_layers=config.num_layers,
+            num_heads=config.num_heads,
+            d_kv=config.d_kv,
+            d_ff=config.d_ff,
             dropout_rate=config.dropout_rate,
         )
     return Prepared(

@@ -88,6 +88,8 @@ def test_bad_configs_are_clear_errors(tmp_path: Path) -> None:
         (["--adam-epsilon", "0"], "adam_epsilon must be > 0"),
         (["--label-smoothing-factor", "1"], "label_smoothing_factor must be in"),
         (["--seed", "-3"], "seed must be >= 0"),
+        (["--num-heads", "0"], "num_heads must be >= 1"),
+        (["--d-ff", "0"], "d_ff must be >= 1"),
         (["--logging-steps", "0"], "logging_steps must be > 0"),
         # The Trainer's own ValueError becomes a one-line SeqilError too.
         (["--load-best-model-at-end", "true", "--eval-strategy", "steps"], "save and eval"),
@@ -178,3 +180,18 @@ def test_one_spelling_of_learner_names_and_the_other_as_an_alias(tmp_path: Path)
          "learners": ["bc", {"name": "bc-gail", "init": "bc"}, "gail"], "seeds": [0]},
     )  # fmt: skip
     assert [(lr.name, lr.algo) for lr in study.learners][1] == ("bc_gail", "bc_gail")
+
+
+def test_the_tiny_t5s_shape_options_reach_the_model(tmp_path: Path) -> None:
+    """--num-heads, --d-kv and --d-ff (and --d-model, --num-layers) build the default T5
+    with those fields, and the saved config records them."""
+    from seqil.algorithms.setup import prepare
+
+    config_class, _ = get_algorithm("bc")
+    config = parse_config(config_class, ["--task", "descramble", "--output-dir", str(tmp_path),
+                                         "--d-model", "32", "--num-layers", "3",
+                                         "--num-heads", "2", "--d-kv", "8", "--d-ff", "96",
+                                         "--max-train-examples", "8"])  # fmt: skip
+    model = prepare(config).model.config
+    assert (model.d_model, model.num_layers, model.num_decoder_layers) == (32, 3, 3)
+    assert (model.num_heads, model.d_kv, model.d_ff) == (2, 8, 96)
