@@ -277,8 +277,15 @@ def allowed_nll(
     labels: torch.Tensor,
     allowed: StateActions,
     ignore_index: int = -100,
+    label_smoothing: float = 0.0,
 ) -> torch.Tensor:
     """Σ_t −log π(a*_t | s_t) with π the softmax over the actions the task allows at s_t.
+
+    With ``label_smoothing`` ε the target is (1 − ε) on a*_t plus ε spread uniformly over
+    the allowed actions (Szegedy et al. 2016, eq. in §7, with the uniform prior over the
+    allowed set instead of the vocabulary): (1 − ε)(−log π(a*_t)) + ε · mean_{a allowed}
+    (−log π(a)); ε = 0 is the plain likelihood. Over the full vocabulary this is
+    ``torch.nn.functional.cross_entropy(..., label_smoothing=ε)``.
 
     The likelihood of the policy that is deployed: every decode is a masked argmax (or a
     masked sample), so mass on a disallowed token is never used, and normalising over the
@@ -314,5 +321,10 @@ def allowed_nll(
         ok = allowed.dense(vocab).to(logits.device).clone()
         ok.scatter_(-1, target[..., None], True)
         gold = logits.gather(-1, target[..., None]).squeeze(-1)
-    norm = torch.logsumexp(logits.float().masked_fill(~ok, float("-inf")), dim=-1)
-    return (norm - gold.float()).masked_fill(~valid, 0.0).sum()
+    scores = logits.float()
+    norm = torch.logsumexp(scores.masked_fill(~ok, float("-inf")), dim=-1)
+    loss = norm - gold.float()
+    if label_smoothing:
+        uniform = norm - scores.masked_fill(~ok, 0.0).sum(-1) / ok.sum(-1).clamp(min=1)
+        loss = (1.0 - label_smoothing) * loss + label_smoothing * uniform
+    return loss.masked_fill(~valid, 0.0).sum()

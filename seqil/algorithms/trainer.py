@@ -110,6 +110,11 @@ class ImitationTrainer(SeqilTrainerMixin, Seq2SeqTrainer):
             if num_items_in_batch is None or not model.training:
                 return super().base_loss(model, inputs, return_outputs, num_items_in_batch)
             return self._token_sum_loss(model, inputs, return_outputs, num_items_in_batch)
+        if self.args.label_smoothing_factor:
+            raise SeqilError(
+                "label_smoothing_factor smooths hard labels; a cost-sensitive target "
+                "(AggreVaTe's, LOLS's) is already a distribution over the actions: set it to 0"
+            )
         costs = [inputs.pop(key) for key in cost_keys]
         labels = inputs.pop("labels")
         decoder_input_ids = inputs.pop("decoder_input_ids", None)
@@ -161,6 +166,8 @@ class ImitationTrainer(SeqilTrainerMixin, Seq2SeqTrainer):
         one process on the global batch (tested), and gradient accumulation is exact.
         """
         labels = inputs.pop("labels")
+        # The Trainer's own label smoother never runs here (this loss replaces its loss).
+        smoothing = float(self.args.label_smoothing_factor)
         unwrapped = self.accelerator.unwrap_model(model)
         if inputs.get("decoder_input_ids") is None:
             inputs["decoder_input_ids"] = unwrapped.prepare_decoder_input_ids_from_labels(
@@ -175,16 +182,19 @@ class ImitationTrainer(SeqilTrainerMixin, Seq2SeqTrainer):
                 labels.reshape(-1).to(logits.device),
                 ignore_index=IGNORE_INDEX,
                 reduction="sum",
+                label_smoothing=smoothing,
             )
         elif allowed.ids is not None and supports_candidate_head(unwrapped):
             with candidate_head(unwrapped, allowed.ids.to(labels.device)):
                 outputs = model(**inputs)
-            loss = allowed_nll(outputs.logits, labels.to(outputs.logits.device), allowed)
+            loss = allowed_nll(outputs.logits, labels.to(outputs.logits.device), allowed,
+                               label_smoothing=smoothing)  # fmt: skip
         else:
             outputs = model(**inputs)
             if allowed.ids is not None:  # a head that cannot be swapped (BART's)
                 allowed = StateActions(mask=allowed.dense(outputs.logits.shape[-1]))
-            loss = allowed_nll(outputs.logits, labels.to(outputs.logits.device), allowed)
+            loss = allowed_nll(outputs.logits, labels.to(outputs.logits.device), allowed,
+                               label_smoothing=smoothing)  # fmt: skip
         loss = loss / torch.as_tensor(count, device=loss.device, dtype=loss.dtype)
         if self.args.average_tokens_across_devices:
             loss = loss * self.accelerator.num_processes  # undone by DDP's gradient mean

@@ -19,11 +19,16 @@ from seqil.mdp.actions import state_masks
 from seqil.mdp.batching import IGNORE_INDEX
 
 
-def _loss(task: str, softmax: str, tmp_path: Path) -> tuple[float, float, int]:
-    """(the trainer's training loss on one batch, the reference loss, label tokens)."""
-    args = ["--task", task, "--output-dir", str(tmp_path / f"{task}-{softmax}"),
+def _loss(
+    task: str, softmax: str, tmp_path: Path, smoothing: float = 0.0
+) -> tuple[float, float, int]:
+    """(the trainer's training loss on one batch, the reference loss, label tokens); with
+    ``smoothing`` ε the reference is (1 − ε)·NLL + ε·mean over the allowed actions of
+    −log p (over the vocabulary for ``full``)."""
+    args = ["--task", task, "--output-dir", str(tmp_path / f"{task}-{softmax}-{smoothing}"),
             "--max-train-examples", "12", "--max-eval-examples", "2", "--seed", "0",
-            "--action-softmax", softmax, "--dropout-rate", "0"]  # fmt: skip
+            "--action-softmax", softmax, "--dropout-rate", "0",
+            "--label-smoothing-factor", str(smoothing)]  # fmt: skip
     prepared = prepare(parse_config(BCConfig, args, algo="bc"))
     trainer = make_trainer(prepared, prepared.train.select_columns(["input_ids", "labels"]))
     batch = Collator(prepared.pad_id)([prepared.train[i] for i in range(6)])
@@ -43,7 +48,9 @@ def _loss(task: str, softmax: str, tmp_path: Path) -> tuple[float, float, int]:
                               labels.shape[1], vocab)  # fmt: skip
     log_p = torch.log_softmax(logits.masked_fill(~allowed, float("-inf")), dim=-1)
     picked = log_p.gather(2, labels.clamp(min=0)[..., None])[..., 0]
-    reference = -picked[labels != IGNORE_INDEX].sum() / count
+    uniform = -(log_p.masked_fill(~allowed, 0.0).sum(-1) / allowed.sum(-1))
+    per_token = (1 - smoothing) * -picked + smoothing * uniform
+    reference = per_token[labels != IGNORE_INDEX].sum() / count
     return float(loss.detach()), float(reference), count
 
 
@@ -55,6 +62,26 @@ def test_allowed_softmax_equals_the_masked_cross_entropy(task: str, tmp_path: Pa
     full, full_reference, _ = _loss(task, "full", tmp_path)
     assert full == pytest.approx(full_reference, rel=1e-5)
     assert allowed < full  # the same logits, normalised over fewer actions
+
+
+@pytest.mark.parametrize("softmax", ["allowed", "full"])
+def test_label_smoothing_spreads_its_mass_over_the_allowed_actions(softmax, tmp_path) -> None:
+    """--label-smoothing-factor reaches the training loss (the Trainer's own smoother never
+    runs under seqil's loss): ε on the allowed actions (the vocabulary for ``full``)."""
+    smoothed, reference, _ = _loss("descramble", softmax, tmp_path, smoothing=0.1)
+    assert smoothed == pytest.approx(reference, rel=1e-5)
+    plain, _, _ = _loss("descramble", softmax, tmp_path)
+    assert smoothed != pytest.approx(plain, rel=1e-3)
+
+
+def test_label_smoothing_is_refused_for_cost_sensitive_targets(tmp_path) -> None:
+    """A cost table is already a distribution over the actions: smoothing it is refused."""
+    args = ["--task", "descramble", "--output-dir", str(tmp_path / "a"),
+            "--max-train-examples", "4", "--label-smoothing-factor", "0.1"]  # fmt: skip
+    prepared = prepare(parse_config(BCConfig, args, algo="bc"))
+    trainer = make_trainer(prepared, prepared.train.select_columns(["input_ids", "labels"]))
+    with pytest.raises(SeqilError, match="label_smoothing_factor smooths hard labels"):
+        trainer.base_loss(prepared.model, {"cost_ref": torch.zeros(1), "labels": None})
 
 
 def test_auto_is_allowed_where_the_task_has_candidates_and_full_elsewhere(tmp_path) -> None:
