@@ -3,8 +3,9 @@ analogue that suits it … measured the same way" as the aligned-input NER polic
 HF T5 in a short loop of its own, one variant beside another, dev token τ at equal steps.)
 
 Every variant is the default tiny T5 of the descrambling recipe (``tasks/descramble/configs/
-bc.yaml``: d_model 128, batch 32, AdamW at 3e-3 decayed linearly to 0, dropout 0.1, gradient
-norm clipped at 1), trained by teacher forcing on the recipe's data and decoded greedily
+bc.yaml``: d_model 128, batch 32, AdamW at 3e-3 decayed linearly to 0, gradient norm clipped
+at 1; dropout 0.1, the recipe's when this was measured — it has none since the sweep), trained
+by teacher forcing on the recipe's data and decoded greedily
 over the words still in the bag; only the output layer and the decoder's inputs differ:
 
 - ``bag``: the recipe's own policy — the tied output layer's logits, softmax over the words
